@@ -1,0 +1,138 @@
+"""Checkpoints: save atomically, load safely, say clearly what is wrong.
+
+A checkpoint is one ``torch.save`` of a dict of tensors, numpy arrays and
+plain Python values. Loading uses ``torch.load(weights_only=True)``, which
+refuses arbitrary pickled objects: a checkpoint from the internet cannot
+run code on your machine.
+"""
+
+from __future__ import annotations
+
+import io
+import pickle
+import random
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from rlteach.errors import RLTeachError
+from rlteach.training.run import write_atomic
+
+FORMAT_VERSION = 1
+
+
+def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> Path:
+    """Write ``payload`` (plus a format tag) to ``path`` atomically."""
+    path = Path(path)
+    buf = io.BytesIO()
+    torch.save({"rlteach_format": FORMAT_VERSION, **payload}, buf)
+    write_atomic(path, buf.getvalue())
+    return path
+
+
+def load_checkpoint(
+    path: str | Path, expected_algo: str | None = None
+) -> dict[str, Any]:
+    """Load a checkpoint written by :func:`save_checkpoint`.
+
+    Raises
+    ------
+    RLTeachError
+        When the file is missing, is not an rlteach checkpoint, is
+        corrupt or truncated, or was written by another algorithm.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise RLTeachError(f"checkpoint not found: {path}")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except (
+        RuntimeError,
+        EOFError,
+        pickle.UnpicklingError,
+        zipfile.BadZipFile,
+        ValueError,
+        OSError,
+    ) as exc:
+        raise RLTeachError(
+            f"{path} is not a readable rlteach checkpoint: the file is "
+            f"corrupt, truncated or not a checkpoint "
+            f"({type(exc).__name__}). Re-save it or pick another file."
+        ) from None
+    if not isinstance(payload, dict) or "rlteach_format" not in payload:
+        raise RLTeachError(f"{path} is not an rlteach checkpoint")
+    if payload["rlteach_format"] != FORMAT_VERSION:
+        raise RLTeachError(
+            f"{path} has checkpoint format {payload['rlteach_format']}; "
+            f"this rlteach reads format {FORMAT_VERSION}"
+        )
+    algo = payload.get("algo")
+    if expected_algo is not None and algo != expected_algo:
+        raise RLTeachError(
+            f"{path} is a {algo} checkpoint, not {expected_algo}"
+        )
+    return payload
+
+
+def load_state_checked(
+    module: torch.nn.Module, state: dict, what: str, path: Path | str
+) -> None:
+    """``module.load_state_dict(state)`` with a clear mismatch message."""
+    try:
+        module.load_state_dict(state)
+    except RuntimeError as exc:
+        lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+        detail = "; ".join(lines[1:3])[:300]
+        raise RLTeachError(
+            f"{path}: the saved {what} does not match this configuration "
+            f"(different env, network or flags?): {detail}"
+        ) from None
+
+
+def rng_state() -> dict[str, Any]:
+    """Python and torch global RNG states (for exact resume).
+
+    Agents draw numpy randomness only from their own seeded Generators
+    (saved with :func:`generator_state`), never from ``np.random``.
+    """
+    return {
+        "python": repr(random.getstate()),
+        "torch": torch.get_rng_state(),
+    }
+
+
+def set_rng_state(state: dict[str, Any]) -> None:
+    """Restore what :func:`rng_state` captured."""
+    import ast
+
+    py = ast.literal_eval(state["python"])
+    random.setstate((py[0], tuple(py[1]), py[2]))
+    torch.set_rng_state(state["torch"])
+
+
+def generator_state(rng: np.random.Generator) -> dict[str, Any]:
+    """A numpy Generator's state in a form ``weights_only`` can load."""
+    st = rng.bit_generator.state
+    return {
+        "bit_generator": st["bit_generator"],
+        "state": int(st["state"]["state"]).to_bytes(16, "little"),
+        "inc": int(st["state"]["inc"]).to_bytes(16, "little"),
+        "has_uint32": int(st["has_uint32"]),
+        "uinteger": int(st["uinteger"]),
+    }
+
+
+def set_generator_state(rng: np.random.Generator, saved: dict) -> None:
+    """Restore a numpy Generator from :func:`generator_state`."""
+    rng.bit_generator.state = {
+        "bit_generator": saved["bit_generator"],
+        "state": {
+            "state": int.from_bytes(saved["state"], "little"),
+            "inc": int.from_bytes(saved["inc"], "little"),
+        },
+        "has_uint32": saved["has_uint32"],
+        "uinteger": saved["uinteger"],
+    }

@@ -1,0 +1,153 @@
+"""Run folders: the config, a CSV log and checkpoints of one training run.
+
+A run folder is what ``rlteach train`` writes and what ``rlteach eval``,
+``rlteach render`` and the plots read::
+
+    runs/<name>/
+      config.json      the full config, so the run can be rebuilt
+      log.csv          one row per log event (training or evaluation)
+      checkpoints/     last.pt (and final.pt when the run ends)
+      tb/              TensorBoard events, when enabled
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import json
+import math
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+
+def write_atomic(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a temporary file and a rename.
+
+    A crash never leaves a half-written file where a good one was.
+    """
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def config_to_dict(cfg: Any) -> dict:
+    """A JSON-friendly dict of a config dataclass."""
+    return dataclasses.asdict(cfg)
+
+
+class CSVLogger:
+    """Append rows to a CSV file with a fixed header; flushes every row.
+
+    Missing fields are written as empty cells, so training rows and
+    evaluation rows can share one file.
+    """
+
+    def __init__(self, path: Path, fields: list[str], append: bool = False):
+        self.path = Path(path)
+        self.fields = list(fields)
+        exists = self.path.exists() and self.path.stat().st_size > 0
+        self._file = open(self.path, "a" if append else "w", newline="")
+        self._writer = csv.DictWriter(self._file, fieldnames=self.fields)
+        if not (append and exists):
+            self._writer.writeheader()
+            self._file.flush()
+
+    def log(self, **row: Any) -> None:
+        clean = {}
+        for key, value in row.items():
+            if key not in self.fields:
+                raise KeyError(f"unknown log field {key!r}")
+            if isinstance(value, float) and not math.isfinite(value):
+                value = str(value)
+            clean[key] = value
+        self._writer.writerow(clean)
+        self._file.flush()
+
+    def close(self) -> None:
+        self._file.close()
+
+
+def read_log(path: Path) -> list[dict[str, str]]:
+    """Rows of a run's ``log.csv`` as dicts of strings."""
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def truncate_log(path: Path, max_step: int) -> None:
+    """Drop rows logged after ``max_step`` (used when resuming a run)."""
+    if not Path(path).exists():
+        return
+    with open(path, newline="") as f:
+        reader = csv.DictReader(f)
+        fields = reader.fieldnames or []
+        rows = [r for r in reader if int(float(r["step"])) <= max_step]
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=fields)
+    writer.writeheader()
+    writer.writerows(rows)
+    write_atomic(Path(path), buf.getvalue().encode())
+
+
+class RunDir:
+    """The folder of one run."""
+
+    def __init__(self, path: str | os.PathLike):
+        self.path = Path(path)
+
+    @property
+    def config_path(self) -> Path:
+        return self.path / "config.json"
+
+    @property
+    def log_path(self) -> Path:
+        return self.path / "log.csv"
+
+    @property
+    def checkpoints(self) -> Path:
+        return self.path / "checkpoints"
+
+    @property
+    def last_checkpoint(self) -> Path:
+        return self.checkpoints / "last.pt"
+
+    def create(self, config: dict) -> RunDir:
+        self.checkpoints.mkdir(parents=True, exist_ok=True)
+        text = json.dumps(config, indent=2, sort_keys=True)
+        write_atomic(self.config_path, text.encode())
+        return self
+
+    def read_config(self) -> dict:
+        return json.loads(self.config_path.read_text())
+
+
+@dataclasses.dataclass
+class RunRecord:
+    """What ``train(cfg)`` returns: where the run is and how it ended."""
+
+    run_dir: Path
+    algo: str
+    env_id: str
+    steps: int
+    episodes: int
+    eval_steps: list[int]
+    eval_means: list[float]
+    steps_per_second: float
+    agent: Any = dataclasses.field(default=None, repr=False)
+
+    @property
+    def final_eval(self) -> float:
+        return self.eval_means[-1] if self.eval_means else float("nan")
+
+    @property
+    def best_eval(self) -> float:
+        return max(self.eval_means) if self.eval_means else float("nan")
