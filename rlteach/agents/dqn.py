@@ -1,0 +1,752 @@
+r"""DQN and its six extensions as flags on one config.
+
+Nature DQN (Mnih et al., 2015) plus Double (van Hasselt et al., 2016),
+Dueling (Wang et al., 2016), Prioritized replay (Schaul et al., 2016),
+Noisy nets (Fortunato et al., 2018), Distributional C51 (Bellemare et al.,
+2017) and n-step returns (Sutton, 1988). Every combination of the six is a
+valid :class:`DQNConfig`; all six together is Rainbow (Hessel et al.,
+2018).
+
+Read :func:`train` top to bottom: it is the whole algorithm. The math it
+calls lives in :mod:`rlteach.targets`, :mod:`rlteach.losses` and
+:mod:`rlteach.distributional`, one pure function per equation.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections import deque
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from rlteach import distributional, losses, targets
+from rlteach.envs.make import check_discrete, is_atari, make_env
+from rlteach.errors import RLTeachError, require
+from rlteach.nets.qnet import QNetwork
+from rlteach.nets.torsos import MLPTorso, NatureCNN
+from rlteach.replay.frames import FrameReplay
+from rlteach.replay.prioritized import PrioritizedReplay
+from rlteach.replay.uniform import UniformReplay
+from rlteach.training.checkpoint import (
+    generator_state,
+    load_checkpoint,
+    load_state_checked,
+    rng_state,
+    save_checkpoint,
+    set_generator_state,
+    set_rng_state,
+)
+from rlteach.training.evaluate import evaluate
+from rlteach.training.progress import postfix, progress_bar
+from rlteach.training.run import (
+    CSVLogger,
+    RunDir,
+    RunRecord,
+    config_to_dict,
+    truncate_log,
+)
+
+ALGO = "dqn"
+LOG_FIELDS = [
+    "step",
+    "episode",
+    "episode_return",
+    "eval_mean",
+    "eval_std",
+    "loss",
+    "q_mean",
+    "epsilon",
+    "beta",
+    "steps_per_sec",
+]
+
+
+@dataclasses.dataclass
+class DQNConfig:
+    """Everything that defines a DQN run. Defaults are the seed's (4.1.1).
+
+    The six extension flags combine freely; ``rlteach.agents.dqn.VARIANTS``
+    names the seed's combinations and ``ENV_PRESETS`` its per-game
+    settings.
+    """
+
+    env_id: str = "CartPole-v1"
+    """Gymnasium id: Atari (``PongNoFrameskip-v4``, ``ALE/Pong-v5``) or a
+    vector task with discrete actions (``CartPole-v1``, ``Acrobot-v1``)."""
+    seed: int = 0
+    """Seeds the networks, exploration, replay sampling and env resets."""
+    total_steps: int = 500_000
+    """Environment steps (agent decisions; 4 frames each on Atari)."""
+
+    # The six extensions.
+    double: bool = False
+    """Double DQN: the online net picks a', the target net values it."""
+    dueling: bool = False
+    """Dueling head: Q = V + A - mean(A)."""
+    noisy: bool = False
+    """NoisyLinear layers in the head; epsilon-greedy is then off."""
+    prioritized: bool = False
+    """Proportional prioritized replay with importance weights."""
+    n_step: int = 1
+    """Length of the multi-step return (1 is ordinary TD)."""
+    distributional: bool = False
+    """C51: learn a categorical return distribution on a fixed support."""
+
+    n_atoms: int = 51
+    """C51 support size."""
+    v_min: float = -10.0
+    """Lowest atom of the C51 support."""
+    v_max: float = 10.0
+    """Highest atom of the C51 support."""
+
+    gamma: float = 0.99
+    """Discount factor."""
+    lr: float = 1e-3
+    """Adam learning rate (the seed's 0.001)."""
+    adam_eps: float = 1.5e-4
+    """Adam epsilon (Rainbow's value; 1e-8 makes C51 unstable)."""
+    batch_size: int = 32
+    """Transitions per gradient step."""
+    buffer_size: int = 100_000
+    """Replay capacity in transitions."""
+    learning_starts: int = 10_000
+    """No gradient steps (and uniform random actions) before this step."""
+    train_freq: int = 1
+    """One gradient step every ``train_freq`` env steps."""
+    loss: Literal["huber", "mse"] = "huber"
+    """Regression loss for non-distributional variants."""
+    max_grad_norm: float = 10.0
+    """Clip the global gradient norm (0 turns clipping off)."""
+
+    target_update: Literal["hard", "soft"] = "hard"
+    """'hard': copy every ``target_update_every`` steps; 'soft': Polyak
+    averaging with ``tau`` after every gradient step (the seed's 5.3)."""
+    target_update_every: int = 1000
+    """Env steps between hard target updates."""
+    tau: float = 0.005
+    """Polyak coefficient for soft target updates."""
+
+    eps_start: float = 1.0
+    """Initial exploration epsilon."""
+    eps_final: float = 0.02
+    """Final exploration epsilon."""
+    eps_decay_steps: int = 100_000
+    """Env steps over which epsilon decays linearly."""
+
+    per_omega: float = 0.5
+    """Priority exponent (the seed's setup uses 0.5; its 2.3.3 says 2)."""
+    per_beta_start: float = 0.4
+    """Initial importance-sampling exponent, annealed to ``per_beta_end``
+    over the run."""
+    per_beta_end: float = 1.0
+    """Final importance-sampling exponent."""
+    sigma0: float = 0.5
+    """Initial noise scale of NoisyLinear layers."""
+
+    hidden: int = 512
+    """Hidden units of the head (each stream when dueling)."""
+    mlp_torso: tuple[int, ...] = (128,)
+    """Torso layers for vector observations (Atari uses the Nature CNN)."""
+    conv_init: Literal["uniform", "normal"] = "uniform"
+    """Conv weight init (the seed's 'parameters initialization')."""
+    max_episode_steps: int | None = None
+    """Atari time limit in agent steps (None: the env's default)."""
+
+    eval_every: int = 10_000
+    """Env steps between evaluations (the seed's protocol)."""
+    eval_episodes: int = 10
+    """Episodes per evaluation, greedy actions, unclipped full games."""
+    eval_max_steps: int | None = None
+    """Cap on steps per evaluation episode (None: play it out)."""
+
+    run_dir: str | None = None
+    """Where the run folder goes (default: runs/dqn-<env>-s<seed>)."""
+    checkpoint_every: int = 50_000
+    """Save runs/.../checkpoints/last.pt at the first episode end after
+    every multiple of this many steps, and at the end."""
+    save_replay: bool = False
+    """Include the replay buffer in checkpoints (exact resume; large)."""
+    tensorboard: bool = False
+    """Also write TensorBoard events under the run folder."""
+    progress: bool = True
+    """Show a progress bar."""
+    threads: int | None = None
+    """torch.set_num_threads (None leaves torch's default)."""
+
+    def validate(self) -> DQNConfig:
+        """Refuse bad values with a message naming the field."""
+        require(self.total_steps >= 1, "total_steps must be >= 1")
+        require(self.n_step >= 1, f"n_step must be >= 1, got {self.n_step}")
+        require(
+            0.0 <= self.gamma <= 1.0,
+            f"gamma must be in [0, 1], got {self.gamma}",
+        )
+        require(self.lr > 0, f"lr must be > 0, got {self.lr}")
+        require(
+            self.batch_size >= 1,
+            f"batch_size must be >= 1, got {self.batch_size}",
+        )
+        require(
+            self.buffer_size >= self.batch_size,
+            f"batch_size ({self.batch_size}) must not exceed buffer_size "
+            f"({self.buffer_size})",
+        )
+        require(self.train_freq >= 1, "train_freq must be >= 1")
+        require(self.learning_starts >= 0, "learning_starts must be >= 0")
+        require(
+            self.loss in ("huber", "mse"),
+            f"loss must be 'huber' or 'mse', got {self.loss!r}",
+        )
+        require(
+            self.target_update in ("hard", "soft"),
+            f"target_update must be 'hard' or 'soft', got "
+            f"{self.target_update!r}",
+        )
+        require(
+            self.target_update_every >= 1, "target_update_every must be >= 1"
+        )
+        require(
+            0.0 < self.tau <= 1.0, f"tau must be in (0, 1], got {self.tau}"
+        )
+        if self.distributional:
+            require(
+                self.v_min < self.v_max,
+                f"v_min ({self.v_min}) must be below v_max ({self.v_max})",
+            )
+            require(
+                self.n_atoms >= 2, f"n_atoms must be >= 2, got {self.n_atoms}"
+            )
+        for name in ("eps_start", "eps_final"):
+            value = getattr(self, name)
+            require(
+                0.0 <= value <= 1.0, f"{name} must be in [0, 1], got {value}"
+            )
+        require(self.eps_decay_steps >= 1, "eps_decay_steps must be >= 1")
+        require(self.per_omega >= 0, "per_omega must be >= 0")
+        require(
+            0.0 <= self.per_beta_start <= 1.0
+            and 0.0 <= self.per_beta_end <= 1.0,
+            "per_beta_start and per_beta_end must be in [0, 1]",
+        )
+        require(self.sigma0 >= 0, "sigma0 must be >= 0")
+        require(
+            self.conv_init in ("uniform", "normal"),
+            f"conv_init must be 'uniform' or 'normal', got {self.conv_init!r}",
+        )
+        require(self.eval_every >= 1, "eval_every must be >= 1")
+        require(self.eval_episodes >= 0, "eval_episodes must be >= 0")
+        require(self.checkpoint_every >= 1, "checkpoint_every must be >= 1")
+        return self
+
+    def default_run_dir(self) -> Path:
+        env = self.env_id.replace("/", "-")
+        return Path(self.run_dir or f"runs/{ALGO}-{env}-s{self.seed}")
+
+
+# The seed's per-game settings (its table in 4.1.1), and a fast CartPole
+# setting for the book's chapters.
+ENV_PRESETS: dict[str, dict] = {
+    "cartpole": dict(
+        env_id="CartPole-v1",
+        total_steps=50_000,
+        buffer_size=50_000,
+        batch_size=64,
+        lr=5e-4,
+        adam_eps=1e-8,
+        learning_starts=1_000,
+        train_freq=1,
+        target_update_every=500,
+        eps_final=0.05,
+        eps_decay_steps=10_000,
+        hidden=128,
+        mlp_torso=(128,),
+        eval_every=2_500,
+        eval_episodes=5,
+        loss="mse",
+    ),
+    "pong": dict(
+        env_id="PongNoFrameskip-v4",
+        total_steps=500_000,
+        buffer_size=100_000,
+        eps_decay_steps=100_000,
+        eps_final=0.02,
+        train_freq=1,
+        conv_init="uniform",
+    ),
+    "boxing": dict(
+        env_id="BoxingNoFrameskip-v4",
+        total_steps=5_000_000,
+        buffer_size=3_000_000,
+        eps_decay_steps=1_000_000,
+        eps_final=0.01,
+        train_freq=4,
+        conv_init="normal",
+    ),
+}
+
+_ALL5 = dict(double=True, dueling=True, noisy=True, prioritized=True)
+
+# The seed's variants (its 4.1.2 and 5.1.1), by name.
+VARIANTS: dict[str, dict] = {
+    "nature": {},
+    "double": dict(double=True),
+    "dueling": dict(dueling=True),
+    "noisy": dict(noisy=True),
+    "per": dict(prioritized=True),
+    "nstep-2": dict(n_step=2),
+    "nstep-3": dict(n_step=3),
+    "nstep-5": dict(n_step=5),
+    "c51": dict(distributional=True),
+    "all5-2step": dict(_ALL5, n_step=2),
+    "all5-3step": dict(_ALL5, n_step=3),
+    "rainbow": dict(_ALL5, n_step=3, distributional=True),
+}
+
+
+def make_config(
+    preset: str = "cartpole", variant: str = "nature", **overrides
+) -> DQNConfig:
+    """A :class:`DQNConfig` from a game preset, a variant and overrides."""
+    if preset not in ENV_PRESETS:
+        raise RLTeachError(
+            f"unknown DQN preset {preset!r}; choose one of "
+            f"{', '.join(ENV_PRESETS)}"
+        )
+    if variant not in VARIANTS:
+        raise RLTeachError(
+            f"unknown DQN variant {variant!r}; choose one of "
+            f"{', '.join(VARIANTS)}"
+        )
+    fields = {f.name for f in dataclasses.fields(DQNConfig)}
+    unknown = sorted(set(overrides) - fields)
+    if unknown:
+        raise RLTeachError(f"unknown DQNConfig field(s): {', '.join(unknown)}")
+    values = {**ENV_PRESETS[preset], **VARIANTS[variant], **overrides}
+    return DQNConfig(**values)
+
+
+def linear_schedule(start: float, end: float, duration: int, t: int) -> float:
+    """Linear interpolation from ``start`` to ``end`` over ``duration``."""
+    frac = min(max(t, 0) / duration, 1.0)
+    return start + frac * (end - start)
+
+
+class DQNAgent:
+    """The networks, the optimizer and one gradient step of any variant."""
+
+    def __init__(self, cfg: DQNConfig, obs_shape: tuple, n_actions: int):
+        self.cfg = cfg
+        self.n_actions = n_actions
+        self.atari = len(obs_shape) == 3
+        self.q_net = self._build(obs_shape)
+        self.target_net = self._build(obs_shape)
+        targets.hard_update(self.target_net, self.q_net)
+        self.target_net.requires_grad_(False)
+        self.optimizer = torch.optim.Adam(
+            self.q_net.parameters(), lr=cfg.lr, eps=cfg.adam_eps
+        )
+        self.z = (
+            distributional.support(cfg.v_min, cfg.v_max, cfg.n_atoms)
+            if cfg.distributional
+            else None
+        )
+        self.rng = np.random.default_rng(cfg.seed)
+        self.gradient_steps = 0
+
+    def _build(self, obs_shape: tuple) -> QNetwork:
+        cfg = self.cfg
+        if self.atari:
+            torso = NatureCNN(in_channels=obs_shape[0], init=cfg.conv_init)
+        else:
+            torso = MLPTorso(int(np.prod(obs_shape)), hidden=cfg.mlp_torso)
+        return QNetwork(
+            torso,
+            self.n_actions,
+            hidden=cfg.hidden,
+            dueling=cfg.dueling,
+            noisy=cfg.noisy,
+            n_atoms=cfg.n_atoms if cfg.distributional else 1,
+            sigma0=cfg.sigma0,
+        )
+
+    def _obs_tensor(self, obs: np.ndarray) -> torch.Tensor:
+        t = torch.as_tensor(np.asarray(obs)).unsqueeze(0)
+        return t if self.atari else t.float()
+
+    def expected_q(self, net: QNetwork, obs: torch.Tensor) -> torch.Tensor:
+        """Q values [B, A] (the mean of the return distribution for C51)."""
+        out = net(obs)
+        if self.z is None:
+            return out
+        return (F.softmax(out, dim=-1) * self.z).sum(-1)
+
+    def q_values(self, obs: np.ndarray) -> np.ndarray:
+        """Greedy-mode Q values [A] for one observation (for rendering)."""
+        was_training = self.q_net.training
+        self.q_net.eval()
+        with torch.inference_mode():
+            q = self.expected_q(self.q_net, self._obs_tensor(obs))[0]
+        self.q_net.train(was_training)
+        return q.numpy()
+
+    def epsilon(self, step: int) -> float:
+        """Exploration epsilon at ``step`` (0 with noisy nets)."""
+        if self.cfg.noisy:
+            return 0.0
+        cfg = self.cfg
+        return linear_schedule(
+            cfg.eps_start,
+            cfg.eps_final,
+            cfg.eps_decay_steps,
+            step - cfg.learning_starts,
+        )
+
+    def act(self, obs: np.ndarray, explore: bool, epsilon: float = 0.0) -> int:
+        """One action: epsilon-greedy (or noisy) when exploring, greedy
+        with mean weights otherwise."""
+        if explore and epsilon > 0 and self.rng.random() < epsilon:
+            return int(self.rng.integers(self.n_actions))
+        self.q_net.train(explore)
+        with torch.inference_mode():
+            q = self.expected_q(self.q_net, self._obs_tensor(obs))
+        self.q_net.train(True)
+        return int(q.argmax(dim=1)[0])
+
+    def update(self, batch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """One gradient step. Returns (loss, per-sample priority, mean Q)."""
+        cfg = self.cfg
+        if cfg.noisy:
+            self.q_net.reset_noise()
+            self.target_net.reset_noise()
+        obs = batch.obs if self.atari else batch.obs.float()
+        next_obs = batch.next_obs if self.atari else batch.next_obs.float()
+        action = batch.action.long().reshape(-1)
+        rows = torch.arange(action.shape[0])
+        weights = batch.weights if cfg.prioritized else None
+        if cfg.distributional:
+            logits = self.q_net(obs)[rows, action]  # [B, N]
+            with torch.no_grad():
+                next_logits = self.target_net(next_obs)  # [B, A, N]
+                next_probs = F.softmax(next_logits, dim=-1)
+                chooser = self.q_net if cfg.double else self.target_net
+                next_a = self.expected_q(chooser, next_obs).argmax(dim=1)
+                target = distributional.categorical_projection(
+                    next_probs[rows, next_a],
+                    batch.reward,
+                    batch.done,
+                    batch.discount,
+                    self.z,
+                )
+            loss = losses.categorical_loss(logits, target, weights)
+            priority = losses.categorical_kl(logits.detach(), target)
+            q_mean = (F.softmax(logits.detach(), -1) * self.z).sum(-1).mean()
+        else:
+            q = self.q_net(obs)[rows, action]
+            with torch.no_grad():
+                next_q_target = self.target_net(next_obs)
+                if cfg.double:
+                    y = targets.double_q_target(
+                        batch.reward,
+                        batch.done,
+                        self.q_net(next_obs),
+                        next_q_target,
+                        batch.discount,
+                    )
+                else:
+                    y = targets.td_target(
+                        batch.reward, batch.done, next_q_target, batch.discount
+                    )
+            loss = losses.bellman_loss(q, y, cfg.loss, weights)
+            priority = (y - q.detach()).abs()
+            q_mean = q.detach().mean()
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        if cfg.max_grad_norm > 0:
+            torch.nn.utils.clip_grad_norm_(
+                self.q_net.parameters(), cfg.max_grad_norm
+            )
+        self.optimizer.step()
+        self.gradient_steps += 1
+        if cfg.target_update == "soft":
+            targets.soft_update(self.target_net, self.q_net, cfg.tau)
+        return loss.detach(), priority, q_mean
+
+    def state_dict(self) -> dict:
+        return {
+            "q_net": self.q_net.state_dict(),
+            "target_net": self.target_net.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "agent_rng": generator_state(self.rng),
+            "gradient_steps": self.gradient_steps,
+        }
+
+    def load_state_dict(self, state: dict, path: Path | str = "") -> None:
+        load_state_checked(self.q_net, state["q_net"], "Q network", path)
+        load_state_checked(
+            self.target_net, state["target_net"], "target network", path
+        )
+        self.optimizer.load_state_dict(state["optimizer"])
+        set_generator_state(self.rng, state["agent_rng"])
+        self.gradient_steps = int(state["gradient_steps"])
+
+
+def make_replay(cfg: DQNConfig, obs_space, atari: bool):
+    """Uniform or prioritized replay over vector or one-frame storage."""
+    if atari:
+        storage = FrameReplay(
+            cfg.buffer_size,
+            frame_shape=tuple(obs_space.shape[1:]),
+            stack=obs_space.shape[0],
+            n_step=cfg.n_step,
+            gamma=cfg.gamma,
+            seed=cfg.seed,
+        )
+    else:
+        storage = UniformReplay(
+            cfg.buffer_size,
+            obs_shape=tuple(obs_space.shape),
+            obs_dtype=np.float32,
+            action_shape=(),
+            action_dtype=np.int64,
+            n_step=cfg.n_step,
+            gamma=cfg.gamma,
+            seed=cfg.seed,
+        )
+    if not cfg.prioritized:
+        return storage
+    return PrioritizedReplay(
+        storage,
+        omega=cfg.per_omega,
+        beta_start=cfg.per_beta_start,
+        beta_end=cfg.per_beta_end,
+        beta_steps=max(cfg.total_steps - cfg.learning_starts, 1),
+    )
+
+
+def episode_seed(seed: int, episode: int) -> int:
+    """The reset seed of training episode ``episode``.
+
+    Seeding every reset (not just the first) makes a resumed run replay
+    the exact episodes an uninterrupted run would see.
+    """
+    return (seed * 1_000_003 + episode) % (2**31)
+
+
+def _tensorboard(run: RunDir, enabled: bool):
+    if not enabled:
+        return None
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:
+        raise RLTeachError(
+            "tensorboard=True needs the tensorboard package: "
+            "pip install 'rlteach[tensorboard]'"
+        ) from None
+    return SummaryWriter(str(run.path / "tb"))
+
+
+def train(cfg: DQNConfig, resume: bool = False) -> RunRecord:
+    """Train a DQN-family agent and write its run folder.
+
+    With ``resume=True`` the run continues from ``checkpoints/last.pt`` of
+    ``cfg``'s run folder; on CPU it then follows exactly the curve an
+    uninterrupted run would (when the replay was saved).
+    """
+    cfg.validate()
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    env = make_env(
+        cfg.env_id, seed=cfg.seed, max_episode_steps=cfg.max_episode_steps
+    )
+    check_discrete(env, "DQN")
+    eval_env = make_env(
+        cfg.env_id,
+        seed=cfg.seed + 10_000,
+        for_eval=True,
+        max_episode_steps=cfg.max_episode_steps,
+    )
+    atari = is_atari(cfg.env_id)
+    torch.manual_seed(cfg.seed)
+    agent = DQNAgent(cfg, env.observation_space.shape, int(env.action_space.n))
+    replay = make_replay(cfg, env.observation_space, atari)
+
+    run = RunDir(cfg.default_run_dir())
+    step, episode = 0, 0
+    eval_steps: list[int] = []
+    eval_means: list[float] = []
+    if resume:
+        ckpt = load_checkpoint(run.last_checkpoint, expected_algo=ALGO)
+        if ckpt["config"] != config_to_dict(cfg):
+            raise RLTeachError(
+                f"{run.last_checkpoint} was written with a different "
+                "config; resume with the same settings or pick another "
+                "run_dir"
+            )
+        agent.load_state_dict(ckpt["agent"], run.last_checkpoint)
+        if "replay" in ckpt:
+            replay.load_state_dict(ckpt["replay"])
+        set_rng_state(ckpt["rng"])
+        step, episode = int(ckpt["step"]), int(ckpt["episode"])
+        eval_steps, eval_means = (
+            list(ckpt["eval_steps"]),
+            list(ckpt["eval_means"]),
+        )
+        truncate_log(run.log_path, step)
+    else:
+        run.create(config_to_dict(cfg))
+    log = CSVLogger(run.log_path, LOG_FIELDS, append=resume)
+    tb = _tensorboard(run, cfg.tensorboard)
+
+    def save(final: bool = False) -> None:
+        payload = {
+            "algo": ALGO,
+            "config": config_to_dict(cfg),
+            "env_id": cfg.env_id,
+            "obs_shape": list(env.observation_space.shape),
+            "n_actions": agent.n_actions,
+            "agent": agent.state_dict(),
+            "rng": rng_state(),
+            "step": step,
+            "episode": episode,
+            "eval_steps": eval_steps,
+            "eval_means": eval_means,
+        }
+        if cfg.save_replay:
+            payload["replay"] = replay.state_dict()
+        save_checkpoint(run.last_checkpoint, payload)
+        if final:
+            payload.pop("replay", None)
+            save_checkpoint(run.checkpoints / "final.pt", payload)
+
+    def greedy(o: np.ndarray) -> int:
+        return agent.act(o, explore=False)
+
+    obs, _ = env.reset(seed=episode_seed(cfg.seed, episode))
+    ep_return, recent = 0.0, deque(maxlen=20)
+    loss_sum, q_sum, n_updates = torch.zeros(()), torch.zeros(()), 0
+    next_ckpt = (step // cfg.checkpoint_every + 1) * cfg.checkpoint_every
+    bar = progress_bar(
+        cfg.total_steps, step, f"dqn {cfg.env_id}", disable=not cfg.progress
+    )
+    t0, t0_step = time.perf_counter(), step
+    speed, checkpoint_due = 0.0, False
+    while step < cfg.total_steps:
+        eps = agent.epsilon(step)
+        if step < cfg.learning_starts:
+            action = int(agent.rng.integers(agent.n_actions))
+        else:
+            action = agent.act(obs, explore=True, epsilon=eps)
+        next_obs, reward, terminated, truncated, _ = env.step(action)
+        replay.add(obs, action, float(reward), next_obs, terminated, truncated)
+        ep_return += float(reward)
+        obs = next_obs
+        step += 1
+
+        if step > cfg.learning_starts and step % cfg.train_freq == 0:
+            if cfg.prioritized:
+                batch = replay.sample(cfg.batch_size, step)
+            else:
+                batch = replay.sample(cfg.batch_size)
+            loss, priority, q_mean = agent.update(batch)
+            if cfg.prioritized:
+                replay.update_priorities(batch.indices, priority.numpy())
+            loss_sum += loss
+            q_sum += q_mean
+            n_updates += 1
+        if cfg.target_update == "hard" and step % cfg.target_update_every == 0:
+            targets.hard_update(agent.target_net, agent.q_net)
+
+        if terminated or truncated:
+            episode += 1
+            recent.append(ep_return)
+            elapsed = time.perf_counter() - t0
+            speed = (step - t0_step) / elapsed if elapsed > 0 else 0.0
+            row = dict(
+                step=step,
+                episode=episode,
+                episode_return=ep_return,
+                epsilon=eps,
+                steps_per_sec=round(speed, 1),
+            )
+            if n_updates:
+                row["loss"] = float(loss_sum) / n_updates
+                row["q_mean"] = float(q_sum) / n_updates
+            if cfg.prioritized:
+                row["beta"] = replay.beta(step)
+            log.log(**row)
+            if tb is not None:
+                tb.add_scalar("train/episode_return", ep_return, step)
+                if n_updates:
+                    tb.add_scalar("train/loss", row["loss"], step)
+            loss_sum, q_sum, n_updates = torch.zeros(()), torch.zeros(()), 0
+            bar.set_postfix(postfix(float(np.mean(recent)), speed))
+            obs, _ = env.reset(seed=episode_seed(cfg.seed, episode))
+            ep_return = 0.0
+            # Checkpoints are taken at episode boundaries only: a resumed
+            # run then starts with a freshly seeded reset, exactly as the
+            # uninterrupted run does (see episode_seed).
+            checkpoint_due = step >= next_ckpt
+
+        if cfg.eval_episodes and step % cfg.eval_every == 0:
+            mean, std, _ = evaluate(
+                eval_env,
+                greedy,
+                cfg.eval_episodes,
+                seed=cfg.seed + 10_000,
+                max_steps=cfg.eval_max_steps,
+            )
+            eval_steps.append(step)
+            eval_means.append(mean)
+            log.log(step=step, episode=episode, eval_mean=mean, eval_std=std)
+            if tb is not None:
+                tb.add_scalar("eval/mean_return", mean, step)
+            bar.set_postfix({**postfix(mean, speed), "eval": f"{mean:.1f}"})
+        if checkpoint_due:
+            save()
+            checkpoint_due = False
+            next_ckpt = (
+                step // cfg.checkpoint_every + 1
+            ) * cfg.checkpoint_every
+        bar.update(1)
+    bar.close()
+    save(final=True)
+    log.close()
+    if tb is not None:
+        tb.close()
+    env.close()
+    eval_env.close()
+    elapsed = time.perf_counter() - t0
+    return RunRecord(
+        run_dir=run.path,
+        algo=ALGO,
+        env_id=cfg.env_id,
+        steps=step,
+        episodes=episode,
+        eval_steps=eval_steps,
+        eval_means=eval_means,
+        steps_per_second=(step - t0_step) / elapsed
+        if elapsed > 0
+        else math.nan,
+        agent=agent,
+    )
+
+
+def load(path: str | Path) -> DQNAgent:
+    """A trained agent from a run folder or a checkpoint file."""
+    from rlteach.agents import checkpoint_path
+
+    path = checkpoint_path(path)
+    ckpt = load_checkpoint(path, expected_algo=ALGO)
+    fields = {f.name for f in dataclasses.fields(DQNConfig)}
+    saved = {k: v for k, v in ckpt["config"].items() if k in fields}
+    saved["mlp_torso"] = tuple(saved.get("mlp_torso", ()))
+    cfg = DQNConfig(**saved)
+    agent = DQNAgent(cfg, tuple(ckpt["obs_shape"]), int(ckpt["n_actions"]))
+    agent.load_state_dict(ckpt["agent"], path)
+    return agent

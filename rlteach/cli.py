@@ -1,0 +1,204 @@
+"""The command line: ``rlteach train | eval | render | book | assign | bench``.
+
+Each subcommand is a thin layer over the library. A user error (an
+:class:`~rlteach.errors.RLTeachError`) prints one line, ``error: ...``,
+without a traceback, and exits with status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from rlteach.errors import RLTeachError
+
+# algo -> (module, config class name)
+TRAINABLE = {
+    "dqn": ("rlteach.agents.dqn", "DQNConfig"),
+    "sac": ("rlteach.agents.sac", "SACConfig"),
+    "ddpg": ("rlteach.agents.ddpg", "DDPGConfig"),
+    "td3": ("rlteach.agents.ddpg", "DDPGConfig"),
+}
+
+USAGE = """\
+rlteach <command> [options]
+
+commands:
+  train ALGO     train an agent (ALGO: dqn, sac, ddpg, td3); every config
+                 field is a flag: `rlteach train dqn --help` lists them
+  eval PATH      evaluate a run folder or checkpoint
+  render PATH    write a video of a run folder, checkpoint or `random`
+  book           execute the chapters and build the HTML book
+  assign         build or grade the classroom assignments
+  bench          run the speed and memory benchmarks
+
+examples:
+  rlteach train dqn --preset cartpole
+  rlteach train dqn --preset pong --variant rainbow
+  rlteach train sac --env Hopper-v5 --preset seed --alpha auto
+  rlteach eval runs/dqn-CartPole-v1-s0 --episodes 10
+  rlteach render runs/dqn-CartPole-v1-s0 --out cartpole.mp4
+"""
+
+
+def _pop_option(args: list[str], name: str) -> tuple[str | None, list[str]]:
+    """Remove ``--name VALUE`` or ``--name=VALUE`` from ``args``."""
+    out, value, i = [], None, 0
+    while i < len(args):
+        arg = args[i]
+        if arg == name:
+            if i + 1 >= len(args):
+                raise RLTeachError(f"{name} needs a value")
+            value = args[i + 1]
+            i += 2
+            continue
+        if arg.startswith(name + "="):
+            value = arg.split("=", 1)[1]
+        else:
+            out.append(arg)
+        i += 1
+    return value, out
+
+
+def cmd_train(argv: list[str]) -> int:
+    if not argv or argv[0] in ("-h", "--help"):
+        print(
+            "usage: rlteach train {dqn,sac,ddpg,td3} [--preset NAME] "
+            "[--variant NAME] [--env ID] [--resume] [config flags]\n"
+            "`rlteach train ALGO --help` lists the config flags."
+        )
+        return 0 if argv else 2
+    algo, rest = argv[0], argv[1:]
+    if algo not in TRAINABLE:
+        raise RLTeachError(
+            f"unknown algorithm {algo!r}; choose one of {', '.join(TRAINABLE)}"
+        )
+    module_name, config_name = TRAINABLE[algo]
+    module = importlib.import_module(module_name)
+    preset, rest = _pop_option(rest, "--preset")
+    variant, rest = _pop_option(rest, "--variant")
+    env, rest = _pop_option(rest, "--env")
+    resume = "--resume" in rest
+    rest = [a for a in rest if a != "--resume"]
+    kwargs = {}
+    if preset is not None:
+        kwargs["preset"] = preset
+    if variant is not None:
+        if algo != "dqn":
+            raise RLTeachError("--variant applies to dqn only")
+        kwargs["variant"] = variant
+    if algo in ("ddpg", "td3"):
+        kwargs["algo"] = algo
+    overrides = {"env_id": env} if env is not None else {}
+    default = module.make_config(**kwargs, **overrides)
+
+    import tyro
+
+    cfg = tyro.cli(
+        getattr(module, config_name),
+        default=default,
+        args=rest,
+        prog=f"rlteach train {algo}",
+        description=(
+            f"Train {algo}. Defaults shown are those of the chosen preset "
+            "(and variant); --preset, --variant, --env and --resume are "
+            "also accepted."
+        ),
+    )
+    record = module.train(cfg, resume=resume)
+    print(
+        f"run folder: {record.run_dir}\n"
+        f"steps: {record.steps}  episodes: {record.episodes}  "
+        f"steps/s: {record.steps_per_second:.0f}\n"
+        f"eval mean return: final {record.final_eval:.2f}  "
+        f"best {record.best_eval:.2f}"
+    )
+    return 0
+
+
+def cmd_eval(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(
+        prog="rlteach eval",
+        description="Evaluate a trained agent: full episodes, greedy or "
+        "mean actions, unclipped rewards.",
+    )
+    parser.add_argument("path", help="run folder or checkpoint file")
+    parser.add_argument("--episodes", type=int, default=10)
+    parser.add_argument("--seed", type=int, default=12345)
+    parser.add_argument(
+        "--max-steps", type=int, default=None, help="cap on steps per episode"
+    )
+    args = parser.parse_args(argv)
+    if args.episodes < 1:
+        raise RLTeachError("--episodes must be >= 1")
+    from rlteach.agents import load_agent
+    from rlteach.envs.make import make_env
+    from rlteach.training.evaluate import evaluate
+
+    agent = load_agent(args.path)
+    env = make_env(agent.cfg.env_id, seed=args.seed, for_eval=True)
+    mean, std, returns = evaluate(
+        env,
+        lambda o: agent.act(o, explore=False),
+        args.episodes,
+        seed=args.seed,
+        max_steps=args.max_steps,
+    )
+    env.close()
+    print(
+        f"{agent.cfg.env_id}: mean return {mean:.2f} +/- {std:.2f} over "
+        f"{args.episodes} episodes"
+    )
+    print("returns: " + ", ".join(f"{r:.1f}" for r in returns))
+    return 0
+
+
+def _delegate(module_name: str, argv: list[str]) -> int:
+    try:
+        module = importlib.import_module(module_name)
+    except ModuleNotFoundError as exc:
+        if exc.name and exc.name.startswith("rlteach"):
+            raise RLTeachError(
+                f"this installation has no {module_name}"
+            ) from None
+        raise RLTeachError(
+            f"{module_name} needs the package {exc.name!r}; install the "
+            "matching extra (see README.md)"
+        ) from None
+    return int(module.main(argv) or 0)
+
+
+COMMANDS = {
+    "train": cmd_train,
+    "eval": cmd_eval,
+    "render": lambda argv: _delegate("rlteach.render", argv),
+    "book": lambda argv: _delegate("rlteach.book", argv),
+    "assign": lambda argv: _delegate("rlteach.assign", argv),
+    "bench": lambda argv: _delegate("rlteach.bench", argv),
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print(USAGE)
+        return 0 if argv else 2
+    command, rest = argv[0], argv[1:]
+    if command not in COMMANDS:
+        print(
+            f"error: unknown command {command!r}\n\n{USAGE}", file=sys.stderr
+        )
+        return 2
+    try:
+        return COMMANDS[command](rest)
+    except RLTeachError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
