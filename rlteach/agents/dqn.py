@@ -269,6 +269,8 @@ ENV_PRESETS: dict[str, dict] = {
         eval_every=2_500,
         eval_episodes=5,
         loss="mse",
+        # Small MLPs run faster on one thread than on several.
+        threads=1,
     ),
     "pong": dict(
         env_id="PongNoFrameskip-v4",
@@ -551,12 +553,17 @@ def _tensorboard(run: RunDir, enabled: bool):
     return SummaryWriter(str(run.path / "tb"))
 
 
-def train(cfg: DQNConfig, resume: bool = False) -> RunRecord:
+def train(
+    cfg: DQNConfig, resume: bool = False, stop_at: int | None = None
+) -> RunRecord:
     """Train a DQN-family agent and write its run folder.
 
     With ``resume=True`` the run continues from ``checkpoints/last.pt`` of
     ``cfg``'s run folder; on CPU it then follows exactly the curve an
-    uninterrupted run would (when the replay was saved).
+    uninterrupted run would (when ``save_replay`` is on; without the
+    replay it restarts from an empty buffer). ``stop_at`` ends this call
+    at the first episode end at or after that step, with a checkpoint, as
+    if the run had been interrupted there: resume it later.
     """
     cfg.validate()
     if cfg.threads:
@@ -662,7 +669,9 @@ def train(cfg: DQNConfig, resume: bool = False) -> RunRecord:
         if cfg.target_update == "hard" and step % cfg.target_update_every == 0:
             targets.hard_update(agent.target_net, agent.q_net)
 
-        if terminated or truncated:
+        episode_ended = terminated or truncated
+        stopping = stop_at is not None and step >= stop_at
+        if episode_ended:
             episode += 1
             recent.append(ep_return)
             elapsed = time.perf_counter() - t0
@@ -707,15 +716,18 @@ def train(cfg: DQNConfig, resume: bool = False) -> RunRecord:
             if tb is not None:
                 tb.add_scalar("eval/mean_return", mean, step)
             bar.set_postfix({**postfix(mean, speed), "eval": f"{mean:.1f}"})
-        if checkpoint_due:
+        if checkpoint_due or (stopping and episode_ended):
             save()
             checkpoint_due = False
             next_ckpt = (
                 step // cfg.checkpoint_every + 1
             ) * cfg.checkpoint_every
         bar.update(1)
+        if stopping and episode_ended:
+            break
     bar.close()
-    save(final=True)
+    if step >= cfg.total_steps:
+        save(final=True)
     log.close()
     if tb is not None:
         tb.close()
