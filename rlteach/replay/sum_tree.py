@@ -1,0 +1,176 @@
+r"""A vectorised sum tree (and min tree) over replay priorities.
+
+The tree is a flat array: node 1 is the root, node :math:`j` has
+children :math:`2j` and :math:`2j + 1`, and the :math:`L` leaves (the
+capacity rounded up to a power of two) sit at :math:`L, \dots, 2L - 1`.
+Every internal node holds the sum of its leaves, so the root is the
+total priority and a prefix-sum search costs :math:`\log_2 L` steps.
+Updates and searches move a whole batch one tree level per numpy
+operation; no Python loop runs over the batch.
+
+A second array holds the minimum over positive leaves (zero leaves count
+as :math:`+\infty`): prioritized replay needs :math:`\min_j P(j)` for the
+largest importance weight.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from rlteach.errors import require
+from rlteach.replay.base import check_indices
+
+__all__ = ["SumTree"]
+
+
+class SumTree:
+    r"""Sums and minima of non-negative leaf priorities, batched.
+
+    Parameters
+    ----------
+    capacity : int
+        Number of leaves used (slots of the replay ring).
+
+    Attributes
+    ----------
+    leaves : int
+        :math:`L`, ``capacity`` rounded up to a power of two.
+    """
+
+    def __init__(self, capacity: int) -> None:
+        require(
+            isinstance(capacity, int | np.integer) and capacity >= 1,
+            f"capacity={capacity!r} must be an integer >= 1",
+        )
+        self.capacity = int(capacity)
+        self.depth = max(int(np.ceil(np.log2(self.capacity))), 0)
+        self.leaves = 1 << self.depth
+        self._sum = np.zeros(2 * self.leaves, np.float64)
+        self._min = np.full(2 * self.leaves, np.inf, np.float64)
+
+    @property
+    def total(self) -> float:
+        r""":math:`\sum_i p_i`."""
+        return float(self._sum[1])
+
+    @property
+    def min(self) -> float:
+        r""":math:`\min \{p_i : p_i > 0\}`; ``inf`` when every leaf is 0."""
+        return float(self._min[1])
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the two trees."""
+        return int(self._sum.nbytes + self._min.nbytes)
+
+    def __getitem__(self, indices: Any) -> np.ndarray:
+        """Leaf priorities :math:`p_i` of ``indices`` (float64)."""
+        scalar = np.ndim(indices) == 0
+        idx = check_indices(indices, self.capacity)
+        values = self._sum[idx + self.leaves]
+        return values[0] if scalar else values
+
+    def update(self, indices: Any, priorities: Any) -> None:
+        r"""Set :math:`p_i` for a batch and refresh all their ancestors.
+
+        A repeated index keeps its *last* priority. Each level is
+        recomputed from its children (not patched by differences), so
+        duplicates cannot double-count and no rounding error accumulates.
+        """
+        idx = check_indices(indices, self.capacity)
+        p = np.asarray(priorities, dtype=np.float64).reshape(-1)
+        if p.size == 1 and idx.size != 1:
+            p = np.full(idx.shape, p[0])
+        require(
+            p.shape == idx.shape,
+            f"got {idx.size} indices but {p.size} priorities",
+        )
+        require(
+            bool(np.all(np.isfinite(p)) and np.all(p >= 0)),
+            "priorities must be finite and >= 0 (a NaN or infinite TD "
+            "error or loss reached the replay buffer)",
+        )
+        if idx.size == 0:
+            return
+        # last occurrence of each index: unique over the reversed batch
+        nodes, first = np.unique(idx[::-1], return_index=True)
+        p = p[::-1][first]
+        nodes = nodes + self.leaves
+        self._sum[nodes] = p
+        self._min[nodes] = np.where(p > 0, p, np.inf)
+        for _ in range(self.depth):
+            nodes = nodes >> 1
+            keep = np.ones(nodes.shape, np.bool_)
+            keep[1:] = nodes[1:] != nodes[:-1]  # nodes stay sorted
+            nodes = nodes[keep]
+            left = nodes << 1
+            self._sum[nodes] = self._sum[left] + self._sum[left + 1]
+            self._min[nodes] = np.minimum(self._min[left], self._min[left + 1])
+
+    def find(self, values: Any) -> np.ndarray:
+        r"""Leaves whose prefix-sum interval contains each value.
+
+        For :math:`u \in [0, \text{total})` returns the :math:`i` with
+        :math:`\sum_{j<i} p_j \le u < \sum_{j \le i} p_j`, all descents of
+        the batch together, level by level. A descent never enters a
+        subtree of zero mass, so a zero-priority leaf is never returned
+        (even when rounding pushes :math:`u` to the total).
+        """
+        u = np.asarray(values, dtype=np.float64).reshape(-1).copy()
+        node = np.ones(u.shape, np.int64)
+        for _ in range(self.depth):
+            left = node << 1
+            left_sum = self._sum[left]
+            right = (u >= left_sum) & (self._sum[left + 1] > 0)
+            u -= np.where(right, left_sum, 0.0)
+            node = left + right
+        return node - self.leaves
+
+    def sample(self, batch_size: int, rng: np.random.Generator) -> np.ndarray:
+        r"""Stratified proportional sample of ``batch_size`` leaves.
+
+        The total is cut into ``batch_size`` equal segments and one value
+        is drawn uniformly in each: :math:`u_b = (b + U_b)\,\text{total} /
+        B`, :math:`U_b \sim \mathcal U[0, 1)`; then :meth:`find`. Each
+        draw lands on leaf :math:`i` with probability :math:`p_i /
+        \text{total}` averaged over the segments, with less variance than
+        independent draws.
+        """
+        require(
+            isinstance(batch_size, int | np.integer) and batch_size >= 1,
+            f"batch_size={batch_size!r} must be an integer >= 1",
+        )
+        total = self.total
+        require(
+            total > 0,
+            "no transition can be sampled yet (every priority is 0): add "
+            "more steps, or end the episode, before sampling",
+        )
+        segment = total / batch_size
+        u = (np.arange(batch_size) + rng.random(batch_size)) * segment
+        return self.find(u)
+
+    def state_dict(self) -> dict[str, Any]:
+        """Capacity and the tree arrays (shared memory, as tensors)."""
+        return {
+            "capacity": self.capacity,
+            "sum": torch.from_numpy(self._sum),
+            "min": torch.from_numpy(self._min),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore :meth:`state_dict` into a tree of the same capacity."""
+        require(
+            int(state["capacity"]) == self.capacity,
+            f"saved sum tree has capacity {state['capacity']}, this one "
+            f"{self.capacity}",
+        )
+        for name, target in (("sum", self._sum), ("min", self._min)):
+            value = state[name]
+            if isinstance(value, Tensor):
+                value = value.numpy()
+            np.copyto(target, np.asarray(value, dtype=np.float64))
