@@ -121,42 +121,18 @@ class _Record:
 
 
 def _env_kind(env_id: str) -> str:
-    """``"atari"``, ``"mujoco"`` or ``"pixels"`` from the registry entry."""
-    import gymnasium
+    """``"atari"``, ``"mujoco"`` or ``"pixels"`` (anything else)."""
+    from rlteach.envs import is_atari, is_mujoco
 
-    try:
-        from rlteach.envs import is_atari
-    except ImportError:
-        is_atari = None
-    if is_atari is not None and is_atari(env_id):
+    if is_atari(env_id):
         return "atari"
-    if env_id.startswith("ALE/") or env_id.endswith("NoFrameskip-v4"):
-        return "atari"
-    try:
-        entry = gymnasium.spec(env_id).entry_point
-    except Exception:  # unknown id: make_env raises the helpful error
-        return "pixels"
-    entry = entry if isinstance(entry, str) else entry.__module__
-    if "mujoco" in str(entry):
+    if is_mujoco(env_id):
         return "mujoco"
-    if "ale_py" in str(entry):
-        return "atari"
     return "pixels"
 
 
 def _make(env_id: str, seed: int, render_mode: str | None):
-    try:
-        from rlteach.envs import make_env
-    except ImportError:  # TEMPORARY until rlteach.envs lands
-        import ale_py
-        import gymnasium
-
-        gymnasium.register_envs(ale_py)
-        env = gymnasium.make(env_id, render_mode=render_mode)
-        if _env_kind(env_id) == "atari":
-            env = gymnasium.wrappers.AtariPreprocessing(env, frame_skip=1)
-            env = gymnasium.wrappers.FrameStackObservation(env, 4)
-        return env
+    from rlteach.envs import make_env
 
     return make_env(env_id, seed=seed, render_mode=render_mode, for_eval=True)
 
@@ -172,7 +148,8 @@ def _wrappers(env) -> Iterator[Any]:
 def _atari_fps(env) -> float:
     skip = 1
     for w in _wrappers(env):
-        skip *= int(getattr(w, "_skip", 1))
+        # MaxAndSkipObservation's _skip, AtariPreprocessing's frame_skip
+        skip *= int(vars(w).get("_skip", vars(w).get("frame_skip", 1)))
     frameskip = getattr(env.unwrapped, "_frameskip", 1)
     skip *= frameskip if isinstance(frameskip, int) else 1
     return _ATARI_HZ / skip
