@@ -9,6 +9,8 @@ counterpart here (the seed's 3.5.3).
 
 from __future__ import annotations
 
+from functools import partial
+
 import torch
 from torch import Tensor, nn
 
@@ -37,6 +39,8 @@ class QCritic(nn.Module):
     noisy : bool
         Use :class:`~rlteach.nets.noisy.NoisyLinear` layers (the seed's
         3.5.3).
+    sigma0 : float
+        Initial noise scale of the NoisyLinear layers.
 
     Math
     ----
@@ -49,13 +53,14 @@ class QCritic(nn.Module):
         act_dim: int,
         hidden: tuple[int, ...] = (256, 256),
         noisy: bool = False,
+        sigma0: float = 0.5,
     ) -> None:
         super().__init__()
         require(
             obs_dim >= 1 and act_dim >= 1,
             f"obs_dim={obs_dim} and act_dim={act_dim} must be >= 1",
         )
-        linear = NoisyLinear if noisy else nn.Linear
+        linear = partial(NoisyLinear, sigma0=sigma0) if noisy else nn.Linear
         self.net = mlp(obs_dim + act_dim, 1, tuple(hidden), linear=linear)
 
     def forward(self, obs: Tensor, action: Tensor) -> Tensor:
@@ -78,7 +83,7 @@ class TwinQ(nn.Module):
 
     Parameters
     ----------
-    obs_dim, act_dim, hidden, noisy
+    obs_dim, act_dim, hidden, noisy, sigma0
         As for :class:`QCritic`.
     """
 
@@ -88,10 +93,11 @@ class TwinQ(nn.Module):
         act_dim: int,
         hidden: tuple[int, ...] = (256, 256),
         noisy: bool = False,
+        sigma0: float = 0.5,
     ) -> None:
         super().__init__()
-        self.q1 = QCritic(obs_dim, act_dim, hidden, noisy)
-        self.q2 = QCritic(obs_dim, act_dim, hidden, noisy)
+        self.q1 = QCritic(obs_dim, act_dim, hidden, noisy, sigma0)
+        self.q2 = QCritic(obs_dim, act_dim, hidden, noisy, sigma0)
 
     def forward(self, obs: Tensor, action: Tensor) -> tuple[Tensor, Tensor]:
         """``obs`` [B, obs_dim], ``action`` [B, D] -> ``(q1, q2)``, [B]
@@ -117,6 +123,8 @@ class DeterministicActor(nn.Module):
         Hidden layer widths.
     noisy : bool
         Use NoisyLinear layers (parameter-space exploration).
+    sigma0 : float
+        Initial noise scale of the NoisyLinear layers.
     """
 
     def __init__(
@@ -125,13 +133,14 @@ class DeterministicActor(nn.Module):
         act_dim: int,
         hidden: tuple[int, ...] = (256, 256),
         noisy: bool = False,
+        sigma0: float = 0.5,
     ) -> None:
         super().__init__()
         require(
             obs_dim >= 1 and act_dim >= 1,
             f"obs_dim={obs_dim} and act_dim={act_dim} must be >= 1",
         )
-        linear = NoisyLinear if noisy else nn.Linear
+        linear = partial(NoisyLinear, sigma0=sigma0) if noisy else nn.Linear
         self.net = mlp(obs_dim, act_dim, tuple(hidden), linear=linear)
 
     def forward(self, obs: Tensor) -> Tensor:

@@ -18,6 +18,7 @@ density in the env's own bounds when they are needed.
 from __future__ import annotations
 
 import math
+from functools import partial
 
 import torch
 import torch.nn.functional as F
@@ -188,6 +189,8 @@ class SquashedGaussianPolicy(nn.Module):
     noisy : bool
         Use :class:`~rlteach.nets.noisy.NoisyLinear` layers (the seed's
         3.5.3); call :meth:`reset_noise` to redraw their noise.
+    sigma0 : float
+        Initial noise scale of the NoisyLinear layers.
 
     Math
     ----
@@ -206,6 +209,7 @@ class SquashedGaussianPolicy(nn.Module):
         hidden: tuple[int, ...] = (256, 256),
         log_std_bounds: tuple[float, float] = (-20.0, 2.0),
         noisy: bool = False,
+        sigma0: float = 0.5,
     ) -> None:
         super().__init__()
         require(
@@ -221,7 +225,7 @@ class SquashedGaussianPolicy(nn.Module):
         self.act_dim = act_dim
         self.log_std_min = float(lo)
         self.log_std_max = float(hi)
-        linear = NoisyLinear if noisy else nn.Linear
+        linear = partial(NoisyLinear, sigma0=sigma0) if noisy else nn.Linear
         self.net = mlp(obs_dim, 2 * act_dim, tuple(hidden), linear=linear)
 
     def distribution_params(self, obs: Tensor) -> tuple[Tensor, Tensor]:
