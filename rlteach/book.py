@@ -386,7 +386,6 @@ def kernel_env(threads: int | None = None) -> dict[str, str]:
     if ignore not in warnings:
         env["PYTHONWARNINGS"] = ",".join(w for w in (warnings, ignore) if w)
     env.setdefault("PYDEVD_DISABLE_FILE_VALIDATION", "1")
-    env.setdefault("JUPYTER_PLATFORM_DIRS", "1")
     if threads is not None:
         env.setdefault("OMP_NUM_THREADS", str(threads))
     return env
