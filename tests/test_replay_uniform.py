@@ -260,3 +260,21 @@ def test_state_dict_round_trip_through_torch_weights_only():
     assert torch.equal(a.obs, b.obs) and torch.equal(a.reward, b.reward)
     with pytest.raises(RLTeachError, match="n_step"):
         make(capacity=9, n_step=2).load_state_dict(state)
+
+
+def test_sample_with_few_sampleable_slots_returns_only_those():
+    # 8 steps of a running episode with n = 8: only slot 0 is final, so
+    # most draws are redrawn and some fall back to the explicit pool
+    buf = make(capacity=32, n_step=8)
+    for t in range(8):
+        buf.add([t] * 3, 0, 1.0, [t + 1] * 3, False, False)
+    assert np.flatnonzero(buf.valid_mask()).tolist() == [0]
+    assert set(buf.sample(256).indices.tolist()) == {0}
+
+
+def test_batch_to_moves_tensors_and_keeps_indices():
+    buf = make(capacity=4)
+    buf.add([0] * 3, 1, 1.0, [1] * 3, True, False)
+    b = buf.sample(2).to("cpu")
+    assert b.obs.device.type == "cpu" and isinstance(b.indices, np.ndarray)
+    assert len(b) == 2

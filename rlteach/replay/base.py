@@ -71,7 +71,9 @@ class Batch:
     def __len__(self) -> int:
         return int(self.indices.shape[0])
 
-    def to(self, device: torch.device | str, non_blocking=False) -> Batch:
+    def to(
+        self, device: torch.device | str, non_blocking: bool = False
+    ) -> Batch:
         """A copy with every tensor on ``device`` (indices stay numpy)."""
         moved = {
             f.name: getattr(self, f.name).to(device, non_blocking=non_blocking)
@@ -98,11 +100,11 @@ def check_indices(indices: Any, capacity: int) -> np.ndarray:
             f"slot indices must be integers, got dtype {idx.dtype}"
         )
     idx = idx.astype(np.int64, copy=False).reshape(-1)
-    require(
-        idx.size == 0 or (idx.min() >= 0 and idx.max() < capacity),
-        f"slot indices must lie in [0, {capacity}), got "
-        f"[{idx.min() if idx.size else 0}, {idx.max() if idx.size else 0}]",
-    )
+    if idx.size and (idx.min() < 0 or idx.max() >= capacity):
+        raise RLTeachError(
+            f"slot indices must lie in [0, {capacity}), got "
+            f"[{idx.min()}, {idx.max()}]"
+        )
     return idx
 
 
@@ -201,10 +203,10 @@ class RingReplay:
         Draws over every written slot and redraws the unsampleable ones
         (a handful near the write head), a vectorised batch per round.
         """
-        require(
-            isinstance(batch_size, int | np.integer) and batch_size >= 1,
-            f"batch_size={batch_size!r} must be an integer >= 1",
-        )
+        if not (isinstance(batch_size, int | np.integer) and batch_size >= 1):
+            raise RLTeachError(
+                f"batch_size={batch_size!r} must be an integer >= 1"
+            )
         upper = self._written_upper()
         require(
             upper > 0,

@@ -47,13 +47,19 @@ from typing import Any
 import numpy as np
 import torch
 
-from rlteach.errors import require
+from rlteach.errors import RLTeachError, require
 from rlteach.replay.base import Batch, RingReplay, check_indices
 from rlteach.replay.nstep import nstep_targets, nstep_window, ring_age
 
 __all__ = ["FrameReplay"]
 
 _EMPTY, _TRANSITION, _FRAME_ONLY = 0, 1, 2
+
+
+def _ring_span(slot: int, offsets: np.ndarray, capacity: int) -> np.ndarray:
+    """Distinct slots ``slot + offsets`` modulo ``capacity``."""
+    span = (slot + offsets) % capacity
+    return span if offsets.size <= capacity else np.unique(span)
 
 
 class FrameReplay(RingReplay):
@@ -85,7 +91,8 @@ class FrameReplay(RingReplay):
     otherwise the rebuilt stacks would silently differ from what the
     agent saw.
 
-    Memory: ``prod(frame_shape) + 16`` bytes per slot (7072 for 84x84).
+    Actions are discrete and stored as int64. Memory:
+    ``prod(frame_shape) + 16`` bytes per slot (7072 for 84x84).
     """
 
     kind = "FrameReplay"
@@ -130,6 +137,7 @@ class FrameReplay(RingReplay):
         self._pos = 0  # history length of the newest transition
         self._continuing = False  # the newest transition did not end
         self._back = np.arange(self.stack - 1, -1, -1, dtype=np.int64)
+        self._span = np.arange(1 - self.n_step, self.stack + 1, dtype=np.int64)
 
     def _config(self) -> dict[str, Any]:
         return {
@@ -172,16 +180,16 @@ class FrameReplay(RingReplay):
         """
         obs, next_obs = np.asarray(obs), np.asarray(next_obs)
         shape = (self.stack, *self.frame_shape)
-        require(
-            obs.shape == shape and next_obs.shape == shape,
-            f"obs/next_obs have shapes {obs.shape}/{next_obs.shape}, "
-            f"expected {shape} (one unbatched frame stack)",
-        )
-        require(
-            obs.dtype == np.uint8 and next_obs.dtype == np.uint8,
-            f"obs/next_obs must be uint8 frames, got {obs.dtype}/"
-            f"{next_obs.dtype}",
-        )
+        if obs.shape != shape or next_obs.shape != shape:
+            raise RLTeachError(
+                f"obs/next_obs have shapes {obs.shape}/{next_obs.shape}, "
+                f"expected {shape} (one unbatched frame stack)"
+            )
+        if obs.dtype != np.uint8 or next_obs.dtype != np.uint8:
+            raise RLTeachError(
+                f"obs/next_obs must be uint8 frames, got {obs.dtype}/"
+                f"{next_obs.dtype}"
+            )
         require(
             np.array_equal(next_obs[:-1], obs[1:]),
             "next_obs must be obs shifted by one frame plus the new frame "
@@ -228,8 +236,7 @@ class FrameReplay(RingReplay):
         self._head = (h + 2) % c if ended else nxt
         self._pos = pos
         self._continuing = not ended
-        span = np.arange(1 - self.n_step, self.stack + 1, dtype=np.int64)
-        self._touched = np.unique((h + span) % c)
+        self._touched = _ring_span(h, self._span, c)
         return h
 
     def _window_and_valid(self, idx: np.ndarray):
@@ -283,12 +290,12 @@ class FrameReplay(RingReplay):
         idx = check_indices(indices, self.capacity)
         require(self._newest >= 0, "the replay buffer is empty")
         w, ok = self._window_and_valid(idx)
-        require(
-            bool(ok.all()),
-            f"slots {idx[~ok][:5].tolist()} cannot be sampled (empty, a "
-            "final frame, history overwritten or n-step window "
-            "incomplete); see valid_mask()",
-        )
+        if not ok.all():
+            raise RLTeachError(
+                f"slots {idx[~ok][:5].tolist()} cannot be sampled (empty, "
+                "a final frame, history overwritten or n-step window "
+                "incomplete); see valid_mask()"
+            )
         returns, discount, done = nstep_targets(w, self.gamma)
         after = (idx + w.length) % self.capacity
         return Batch(

@@ -256,8 +256,10 @@ class PrioritizedReplay:
         valid = self.storage.valid_at(touched)
         current = self.tree[touched]
         keep = valid & (current > 0) & (touched != slot)
-        new = np.where(valid, self.max_priority, 0.0)
-        self.tree.update(touched, np.where(keep, current, new))
+        new = np.where(keep, current, np.where(valid, self.max_priority, 0.0))
+        changed = new != current
+        if changed.any():
+            self.tree.update(touched[changed], new[changed])
         return slot
 
     def sample(self, batch_size: int, step: int) -> Batch:

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from rlteach.errors import require
+from rlteach.errors import RLTeachError, require
 from rlteach.replay.base import check_indices
 
 __all__ = ["SumTree"]
@@ -51,6 +51,9 @@ class SumTree:
         self.leaves = 1 << self.depth
         self._sum = np.zeros(2 * self.leaves, np.float64)
         self._min = np.full(2 * self.leaves, np.inf, np.float64)
+        # row j of a pair view holds nodes 2j and 2j + 1: node j's children
+        self._sum_pairs = self._sum.reshape(-1, 2)
+        self._min_pairs = self._min.reshape(-1, 2)
 
     @property
     def total(self) -> float:
@@ -85,15 +88,15 @@ class SumTree:
         p = np.asarray(priorities, dtype=np.float64).reshape(-1)
         if p.size == 1 and idx.size != 1:
             p = np.full(idx.shape, p[0])
-        require(
-            p.shape == idx.shape,
-            f"got {idx.size} indices but {p.size} priorities",
-        )
-        require(
-            bool(np.all(np.isfinite(p)) and np.all(p >= 0)),
-            "priorities must be finite and >= 0 (a NaN or infinite TD "
-            "error or loss reached the replay buffer)",
-        )
+        if p.shape != idx.shape:
+            raise RLTeachError(
+                f"got {idx.size} indices but {p.size} priorities"
+            )
+        if not (np.isfinite(p).all() and (p >= 0).all()):
+            raise RLTeachError(
+                "priorities must be finite and >= 0 (a NaN or infinite TD "
+                "error or loss reached the replay buffer)"
+            )
         if idx.size == 0:
             return
         # last occurrence of each index: unique over the reversed batch
@@ -102,14 +105,14 @@ class SumTree:
         nodes = nodes + self.leaves
         self._sum[nodes] = p
         self._min[nodes] = np.where(p > 0, p, np.inf)
+        # Parents shared by several leaves are recomputed more than once,
+        # always to the same value: no need to deduplicate them.
         for _ in range(self.depth):
-            nodes = nodes >> 1
-            keep = np.ones(nodes.shape, np.bool_)
-            keep[1:] = nodes[1:] != nodes[:-1]  # nodes stay sorted
-            nodes = nodes[keep]
-            left = nodes << 1
-            self._sum[nodes] = self._sum[left] + self._sum[left + 1]
-            self._min[nodes] = np.minimum(self._min[left], self._min[left + 1])
+            nodes >>= 1
+            kids = self._sum_pairs[nodes]
+            self._sum[nodes] = kids[:, 0] + kids[:, 1]
+            kids = self._min_pairs[nodes]
+            self._min[nodes] = np.minimum(kids[:, 0], kids[:, 1])
 
     def find(self, values: Any) -> np.ndarray:
         r"""Leaves whose prefix-sum interval contains each value.
@@ -123,11 +126,11 @@ class SumTree:
         u = np.asarray(values, dtype=np.float64).reshape(-1).copy()
         node = np.ones(u.shape, np.int64)
         for _ in range(self.depth):
-            left = node << 1
-            left_sum = self._sum[left]
-            right = (u >= left_sum) & (self._sum[left + 1] > 0)
-            u -= np.where(right, left_sum, 0.0)
-            node = left + right
+            kids = self._sum_pairs[node]
+            right = (u >= kids[:, 0]) & (kids[:, 1] > 0)
+            u -= kids[:, 0] * right
+            node <<= 1
+            node += right
         return node - self.leaves
 
     def sample(self, batch_size: int, rng: np.random.Generator) -> np.ndarray:

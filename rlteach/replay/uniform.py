@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from rlteach.errors import require
+from rlteach.errors import RLTeachError, require
 from rlteach.replay.base import (
     Batch,
     RingReplay,
@@ -140,15 +140,16 @@ class UniformReplay(RingReplay):
         obs = np.asarray(obs, dtype=self.obs_dtype)
         next_obs = np.asarray(next_obs, dtype=self.obs_dtype)
         action = np.asarray(action, dtype=self.action_dtype)
-        require(
-            obs.shape == self.obs_shape and next_obs.shape == self.obs_shape,
-            f"obs/next_obs have shapes {obs.shape}/{next_obs.shape}, "
-            f"expected {self.obs_shape} (one unbatched transition)",
-        )
-        require(
-            action.shape == self.action_shape,
-            f"action has shape {action.shape}, expected {self.action_shape}",
-        )
+        if obs.shape != self.obs_shape or next_obs.shape != self.obs_shape:
+            raise RLTeachError(
+                f"obs/next_obs have shapes {obs.shape}/{next_obs.shape}, "
+                f"expected {self.obs_shape} (one unbatched transition)"
+            )
+        if action.shape != self.action_shape:
+            raise RLTeachError(
+                f"action has shape {action.shape}, expected "
+                f"{self.action_shape}"
+            )
         prev = self.newest
         if (
             self.n_step > 1
@@ -172,7 +173,9 @@ class UniformReplay(RingReplay):
         self._next = (s + 1) % self.capacity
         self._size = min(self._size + 1, self.capacity)
         back = np.arange(self.n_step, dtype=np.int64)
-        self._touched = np.unique((s - back) % self.capacity)
+        self._touched = (s - back) % self.capacity
+        if self.n_step > self.capacity:
+            self._touched = np.unique(self._touched)
         return s
 
     def _window(self, idx: np.ndarray):
@@ -206,11 +209,11 @@ class UniformReplay(RingReplay):
         require(self._size > 0, "the replay buffer is empty")
         w = self._window(idx)
         ok = (idx < self._size) & w.complete
-        require(
-            bool(ok.all()),
-            f"slots {idx[~ok][:5].tolist()} cannot be sampled yet (empty "
-            "or n-step window incomplete); see valid_mask()",
-        )
+        if not ok.all():
+            raise RLTeachError(
+                f"slots {idx[~ok][:5].tolist()} cannot be sampled yet "
+                "(empty or n-step window incomplete); see valid_mask()"
+            )
         returns, discount, done = nstep_targets(w, self.gamma)
         return Batch(
             obs=as_batch_tensor(self.obs[idx]),
