@@ -65,7 +65,7 @@ __all__ = [
 CHAPTER_TIMEOUT = 200.0
 
 _INSTALL_HINT = "pip install -e '.[book]'"
-_CHAPTER_RE = re.compile(r"^\d\d_[a-z0-9_]+$")
+_CHAPTER_RE = re.compile(r"^(0[1-9]|[1-9][0-9])_[a-z0-9_]+$")
 _ANSI_RE = re.compile(r"\x1b\[[0-9;]*[A-Za-z]")
 _INLINE_BACKEND = "module://matplotlib_inline.backend_inline"
 
@@ -334,7 +334,8 @@ def toc_entries(book: str | os.PathLike | None = None) -> list[str]:
 
 
 def chapter_entries(book: str | os.PathLike | None = None) -> list[str]:
-    """The numbered chapters of the toc (``NN_<topic>``), in order."""
+    """The numbered chapters of the toc (``NN_<topic>``, NN >= 01), in
+    order."""
     return [e for e in toc_entries(book) if _CHAPTER_RE.match(Path(e).name)]
 
 

@@ -1,0 +1,374 @@
+"""The book: every chapter of the toc executes headless within its time
+budget, the HTML builds offline, and ``rlteach book`` works end to end.
+
+Each chapter is one test (``pytest -n 2`` spreads them over two workers).
+A chapter that the toc lists but that does not exist fails.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import sys
+from pathlib import Path
+
+import pytest
+
+from rlteach import book
+from rlteach.errors import RLTeachError
+
+ROOT = Path(__file__).resolve().parents[1]
+BOOK = ROOT / "book"
+CHAPTERS = [
+    "01_dqn",
+    "02_atari",
+    "03_double",
+    "04_dueling",
+    "05_per",
+    "06_noisy",
+    "07_c51",
+    "08_nstep",
+    "09_rainbow",
+    "10_soft_pi",
+    "11_sac",
+    "12_temperature",
+    "13_ddpg_td3",
+    "14_open_questions",
+]
+TOC_CHAPTERS = book.chapter_entries(BOOK)
+HEADER = """\
+---
+jupytext:
+  text_representation:
+    extension: .md
+    format_name: myst
+    format_version: 0.13
+kernelspec:
+  display_name: Python 3
+  language: python
+  name: python3
+---
+"""
+NONEXISTING = "toctree contains reference to nonexisting document"
+
+
+def _threads() -> int | None:
+    """One torch thread per kernel when pytest-xdist runs two at once."""
+    return 1 if os.environ.get("PYTEST_XDIST_WORKER") else None
+
+
+# --------------------------------------------------------------------------
+# the book's own chapters
+
+
+def test_toc_lists_the_fourteen_chapters_in_order():
+    entries = book.toc_entries(BOOK)
+    assert entries[0] == "intro"
+    assert TOC_CHAPTERS == CHAPTERS
+    for page in ("notation", "00_how_to_use", "performance"):
+        assert page in entries
+
+
+def test_every_page_of_the_toc_exists():
+    missing = [
+        f"book/{e}.md"
+        for e in book.toc_entries(BOOK)
+        if not (BOOK / f"{e}.md").is_file()
+    ]
+    if missing:
+        pytest.fail(
+            "listed in book/_toc.yml but not written: " + ", ".join(missing),
+            pytrace=False,
+        )
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("chapter", TOC_CHAPTERS)
+def test_chapter_executes(chapter):
+    path = BOOK / f"{chapter}.md"
+    if not path.is_file():
+        pytest.fail(
+            f"{chapter} is listed in book/_toc.yml but book/{chapter}.md "
+            "does not exist",
+            pytrace=False,
+        )
+    if not book.is_notebook(path):
+        pytest.fail(
+            f"book/{chapter}.md has no jupytext MyST header; start it "
+            f"with\n{HEADER}",
+            pytrace=False,
+        )
+    try:
+        book.execute(
+            path, timeout=book.CHAPTER_TIMEOUT, cwd=BOOK, threads=_threads()
+        )
+    except book.ChapterError as exc:
+        pytest.fail(str(exc), pytrace=False)
+
+
+def test_html_builds_offline_without_executing(tmp_path):
+    result = book.build_html(
+        BOOK, out=tmp_path / "_build", execute_notebooks="off"
+    )
+    html = result.html
+    present = [
+        e for e in book.toc_entries(BOOK) if (BOOK / f"{e}.md").is_file()
+    ]
+    pages = [e for e in present if not (html / f"{e}.html").is_file()]
+    assert not pages, f"no HTML page for {pages}"
+    assert (html / "index.html").is_file()
+    bad = [w for w in result.warnings if NONEXISTING not in w]
+    if bad:
+        pytest.fail(
+            "the book build has warnings (missing references, includes, "
+            "figures, ...):\n" + "\n".join(bad),
+            pytrace=False,
+        )
+    # every labelled equation is rendered, with MathJax on its page
+    for entry in present:
+        text = (BOOK / f"{entry}.md").read_text(encoding="utf-8")
+        labels = re.findall(r"\$\$\s*\((eq-[a-z0-9-]+)\)\s*$", text, re.M)
+        if not labels:
+            continue
+        page = (html / f"{entry}.html").read_text(encoding="utf-8")
+        assert "mathjax" in page.lower(), f"{entry}.html loads no MathJax"
+        for label in labels:
+            assert f'id="equation-{label}"' in page, (entry, label)
+    notation = (html / "notation.html").read_text(encoding="utf-8")
+    assert "mathjax" in notation.lower()
+    assert r"\gamma" in notation
+
+
+# --------------------------------------------------------------------------
+# the machinery, on a small book written here
+
+DEMO = (
+    HEADER
+    + r"""
+# A demo chapter
+
+The target is
+
+$$
+y = r + \gamma (1 - d) \max_{a'} Q_{\bar\theta}(s', a')
+$$ (eq-td-target)
+
+and {eq}`eq-td-target` is
+
+```{literalinclude} ../rlteach/targets.py
+:pyobject: td_target
+```
+
+```{code-cell} ipython3
+import matplotlib.pyplot as plt
+import numpy as np
+from rlteach.book import pending, show
+from rlteach.render import show as show_video
+
+show("rlteach.targets.td_target")
+print("hello from the kernel")
+```
+
+```{code-cell} ipython3
+fig, ax = plt.subplots(figsize=(3, 2))
+ax.plot(np.arange(5) ** 2)
+plt.show()
+```
+
+```{code-cell} ipython3
+frames = np.zeros((6, 32, 48, 3), np.uint8)
+frames[:, :, :, 1] = np.linspace(0, 250, 6)[:, None, None].astype(np.uint8)
+show_video(frames, fps=6)
+pending("rlteach train dqn --preset pong", "Pong curves (10M frames, 3 seeds)")
+```
+"""
+)
+BROKEN = (
+    HEADER
+    + """
+# Broken
+
+```{code-cell} ipython3
+x = 1
+```
+
+```{code-cell} ipython3
+y = x + 1
+raise ValueError("planted failure")
+```
+"""
+)
+SLOW = (
+    HEADER
+    + """
+# Slow
+
+```{code-cell} ipython3
+import time
+```
+
+```{code-cell} ipython3
+time.sleep(60)
+```
+"""
+)
+
+
+def _small_book(tmp_path: Path, chapters: dict[str, str]) -> Path:
+    """A book with the project's _config.yml, an intro and ``chapters``;
+    ``../rlteach/`` resolves to the package, as in the real book."""
+    root = tmp_path / "book"
+    root.mkdir()
+    (tmp_path / "rlteach").symlink_to(ROOT / "rlteach")
+    (root / "_config.yml").write_text(
+        (BOOK / "_config.yml").read_text(encoding="utf-8")
+    )
+    toc = "format: jb-book\nroot: intro\nchapters:\n" + "".join(
+        f"  - file: {name}\n" for name in chapters
+    )
+    (root / "_toc.yml").write_text(toc)
+    (root / "intro.md").write_text("# Intro\n\nWith $\\gamma$.\n")
+    for name, text in chapters.items():
+        (root / f"{name}.md").write_text(text)
+    return root
+
+
+def test_execute_reports_the_failing_chapter_cell_and_line(tmp_path):
+    root = _small_book(tmp_path, {"01_broken": BROKEN})
+    with pytest.raises(book.ChapterError) as err:
+        book.execute(root / "01_broken.md", timeout=60)
+    msg = str(err.value)
+    assert "01_broken.md" in msg
+    assert "code cell 2" in msg
+    # the raise is on line 2 of the second cell: fence line + 2
+    lines = BROKEN.splitlines()
+    fences = [i + 1 for i, s in enumerate(lines) if s.startswith("```{code")]
+    assert f"01_broken.md:{fences[1] + 2}" in msg
+    assert "ValueError: planted failure" in msg
+
+
+def test_execute_enforces_the_chapter_budget(tmp_path):
+    root = _small_book(tmp_path, {"01_slow": SLOW})
+    with pytest.raises(book.ChapterError, match=r"code cell 2.*budget"):
+        book.execute(root / "01_slow.md", timeout=6)
+
+
+def test_rlteach_book_executes_then_builds_from_the_cache(tmp_path, capsys):
+    root = _small_book(tmp_path, {"01_demo": DEMO})
+    assert book.main(["--book", str(root)]) == 0
+    out = capsys.readouterr().out
+    assert "HTML book:" in out
+    html = root / "_build" / "html"
+    page = (html / "01_demo.html").read_text(encoding="utf-8")
+    # the build took the outputs of the execution: it executed nothing
+    log = (root / "_build" / "build.log").read_text()
+    assert "Using cached notebook" in log
+    assert "Executing notebook" not in log
+    assert "hello from the kernel" in page
+    assert "<video" in page and "data:video/mp4;base64," in page
+    assert "<img" in page  # the matplotlib figure
+    assert 'id="equation-eq-td-target"' in page
+    assert 'href="#equation-eq-td-target"' in page
+    # td_target's source twice: the literalinclude and show()
+    assert page.count("Book: eq-td-target") >= 2
+    assert "Pending." in page and "rlteach train dqn --preset pong" in page
+    assert "IProgress" not in page
+    # --no-execute rebuilds from the cache, executing nothing
+    (html / "01_demo.html").unlink()
+    assert book.main(["--book", str(root), "--no-execute"]) == 0
+    page = (html / "01_demo.html").read_text(encoding="utf-8")
+    assert "hello from the kernel" in page
+    log = (root / "_build" / "build.log").read_text()
+    assert "Executing notebook" not in log
+
+
+def test_rlteach_book_stops_at_a_failing_chapter(tmp_path):
+    root = _small_book(tmp_path, {"01_broken": BROKEN})
+    with pytest.raises(book.ChapterError, match="01_broken.md.*code cell 2"):
+        book.main(["--book", str(root), "--timeout", "60"])
+    assert not (root / "_build" / "html").exists()
+
+
+def test_rlteach_book_rejects_unknown_chapters(tmp_path):
+    root = _small_book(tmp_path, {"01_broken": BROKEN})
+    with pytest.raises(RLTeachError, match="no chapter '07'.*01_broken"):
+        book.main(["--book", str(root), "--chapters", "07"])
+    with pytest.raises(RLTeachError, match="timeout"):
+        book.main(["--book", str(root), "--timeout", "0"])
+    (root / "_toc.yml").write_text(
+        "format: jb-book\nroot: intro\nchapters:\n  - file: 01_broken\n"
+        "  - file: 02_later\n"
+    )
+    with pytest.raises(RLTeachError, match="02_later.*not written yet"):
+        book.main(["--book", str(root), "--chapters", "02"])
+
+
+def test_missing_jupyter_book_says_what_to_install(monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, "jupyter_book", None)
+    with pytest.raises(RLTeachError, match=r"pip install -e '\.\[book\]'"):
+        book.main(["--no-execute"])
+    from rlteach import cli
+
+    assert cli.main(["book", "--no-execute"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and ".[book]" in err
+    assert "Traceback" not in err
+
+
+# --------------------------------------------------------------------------
+# helpers the chapters call
+
+
+def test_show_prints_library_source_outside_a_notebook(capsys):
+    from rlteach.targets import td_target
+
+    book.show(td_target)
+    out = capsys.readouterr().out
+    assert out.startswith("def td_target(")
+    assert "Book: eq-td-target" in out
+    book.show("rlteach.nets.noisy.NoisyLinear.reset_noise")
+    assert "def reset_noise(" in capsys.readouterr().out
+    with pytest.raises(RLTeachError, match="no attribute 'nope'"):
+        book.show("rlteach.targets.nope")
+    with pytest.raises(RLTeachError, match="no source"):
+        book.show(len)
+
+
+def test_results_path_and_run_dirs_do_not_depend_on_cwd(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert book.results_path("pong", "log.csv") == (
+        ROOT / "results" / "pong" / "log.csv"
+    )
+    with pytest.raises(RLTeachError, match="has not been made"):
+        book.results_path("no-such-run", must_exist=True)
+    run = book.book_run_dir("test-book-run")
+    assert run.parent == BOOK / "_build" / "runs"
+    run.mkdir()
+    (run / "log.csv").write_text("step\n")
+    again = book.book_run_dir("test-book-run")
+    assert again == run and not again.exists()  # fresh: emptied
+    with pytest.raises(RLTeachError, match="run name"):
+        book.book_run_dir("../escape")
+
+
+def test_video_file_and_pending_outside_a_notebook(tmp_path, capsys):
+    with pytest.raises(RLTeachError, match="does not exist"):
+        book.video_file(tmp_path / "missing.mp4")
+    video = tmp_path / "v.mp4"
+    video.write_bytes(b"\x00")
+    book.video_file(video)
+    book.pending("rlteach train sac --preset seed", "Hopper curves")
+    out = capsys.readouterr().out
+    assert "v.mp4" in out
+    assert "Pending." in out and "rlteach train sac --preset seed" in out
+
+
+def test_toc_parsing_and_notebook_detection(tmp_path):
+    root = _small_book(tmp_path, {"01_demo": DEMO, "02_plain": "# Plain\n"})
+    assert book.toc_entries(root) == ["intro", "01_demo", "02_plain"]
+    assert book.chapter_entries(root) == ["01_demo", "02_plain"]
+    assert book.is_notebook(root / "01_demo.md")
+    assert not book.is_notebook(root / "02_plain.md")
+    assert not book.is_notebook(root / "absent.md")
+    with pytest.raises(RLTeachError, match="jupytext MyST header"):
+        book.read_chapter(root / "02_plain.md")
