@@ -15,8 +15,9 @@ What a frame shows depends on the environment:
   are tiled 2 x 2 and shown to the right of it, scaled to the screen's
   height, so one can compare what the agent sees with what a person sees.
 - MuJoCo: an offscreen ``mujoco.Renderer`` of ``width`` x ``height``
-  pixels with a tracking camera that follows the torso, shadows and
-  reflections off (they cost 4-5x the frame rate on a CPU rasteriser).
+  pixels with a tracking camera that follows the torso; shadows,
+  reflections and multisample antialiasing are off (together they cost
+  about 10x the frame rate on a CPU rasteriser).
 - Anything else (CartPole, ...): the environment's ``rgb_array`` image.
 
 gymnasium's own ``MujocoRenderer`` is not used for MuJoCo: it fixes the
@@ -51,6 +52,7 @@ __all__ = ["Rollout", "rollout", "write_video", "show", "main"]
 # Atari consoles draw 60 frames per second; the agent acts every 4th.
 _ATARI_HZ = 60.0
 _MUJOCO_SIZE = 480
+_X264_FAST = ["-preset", "veryfast"]
 
 
 @dataclass
@@ -225,9 +227,14 @@ def draw_cartpole(env) -> np.ndarray:
 
 
 class _MujocoCamera:
-    """Offscreen renderer with a camera tracking the torso."""
+    """Offscreen renderer with a camera tracking the torso.
 
-    def __init__(self, env, width: int, height: int):
+    ``fast`` turns off shadows, reflections and multisample antialiasing:
+    on a software rasteriser (Mesa llvmpipe) each costs a factor of 2-4 in
+    frames per second (``benchmarks/bench_render.py``).
+    """
+
+    def __init__(self, env, width: int, height: int, fast: bool = True):
         import mujoco
 
         u = env.unwrapped
@@ -235,10 +242,12 @@ class _MujocoCamera:
         vis = self.model.vis.global_
         vis.offwidth = max(int(vis.offwidth), width)
         vis.offheight = max(int(vis.offheight), height)
+        if fast:  # read when the GL context is made, so set it first
+            self.model.vis.quality.offsamples = 0
         self.renderer = mujoco.Renderer(self.model, height, width)
         flags = self.renderer.scene.flags
-        flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
-        flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+        flags[mujoco.mjtRndFlag.mjRND_SHADOW] = int(not fast)
+        flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = int(not fast)
         self.camera = mujoco.MjvCamera()
         self.camera.type = mujoco.mjtCamera.mjCAMERA_TRACKING
         torso = mujoco.mj_name2id(
@@ -629,6 +638,12 @@ def write_video(
         f"frames must be [H, W, 3] RGB; got a frame of shape {first.shape}.",
     )
     codec = "gif" if path.suffix.lower() == ".gif" else "h264"
+    options = {}
+    if codec == "h264":
+        # x264's "veryfast" preset encodes ~3x faster than its default for
+        # ~15% more bytes; qp as mediapy picks it by frame size.
+        small = first.shape[0] * first.shape[1] <= 640 * 480
+        options = dict(qp=20 if small else 28, ffmpeg_args=_X264_FAST)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(
         dir=path.parent, prefix=f".{path.stem}.", suffix=path.suffix
@@ -636,7 +651,7 @@ def write_video(
     os.close(fd)
     try:
         with mediapy.VideoWriter(
-            tmp, shape=first.shape[:2], fps=float(fps), codec=codec
+            tmp, shape=first.shape[:2], fps=float(fps), codec=codec, **options
         ) as writer:
             writer.add_image(first)
             for frame in it:

@@ -330,3 +330,18 @@ def test_gl_works_here():
     assert headless.ensure_gl() in ("egl", "osmesa", "glfw")
     ok, why = headless._probe_in_process()
     assert ok, why
+
+
+def test_show_and_gif(tmp_path):
+    ro = render.rollout(
+        "random",
+        "CartPole-v1",
+        max_steps=3,
+        width=60,
+        height=40,
+        progress=False,
+    )
+    html = render.show(ro, return_html=True)
+    assert "<video" in html
+    gif = render.write_video(ro, tmp_path / "c.gif")
+    assert _read(gif).shape == (len(ro), 40, 60, 3)
