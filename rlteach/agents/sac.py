@@ -683,7 +683,9 @@ def train_loop(
     training episodes, evaluate ``eval_episodes`` episodes with the
     deterministic action (the seed's protocol); the run also ends with an
     evaluation. Metrics stay on the device and are averaged into one log
-    row per training episode.
+    row per training episode (the only host sync of the learning side);
+    ``steps_per_sec`` counts training wall time only, evaluations
+    excluded.
     """
     replay = make_replay(cfg, agent.obs_dim, agent.act_dim)
     run = RunDir(default_run_dir(algo, cfg))
