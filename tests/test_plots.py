@@ -61,8 +61,15 @@ def _write_log(path, fields, rows):
 
 @pytest.fixture
 def sac_logs(tmp_path):
-    """SAC-style logs: alpha on training rows, eval on every 3rd row."""
-    fields = ["step", "episode_return", "alpha", "eval_mean", "eval_std"]
+    """Logs with SAC's columns: alpha on training rows, eval rows between.
+
+    (A real SAC run logs alpha once per episode, too few points in a test
+    budget; the columns are SAC's own.)
+    """
+    from rlteach.agents import sac
+
+    fields = sac.BASE_LOG_FIELDS + sac.SACAgent.metric_names
+    assert "alpha" in fields
     runs = {}
     for name, alphas in (
         ("learned", [1.0, 0.5, 0.2, 0.1, 0.08, 0.07]),
@@ -226,6 +233,11 @@ def test_temperature_plot(sac_logs):
     assert ax.get_yscale() == "log"
     assert "alpha" in ax.get_ylabel()
     plt.close("all")
+
+
+def test_temperature_plot_needs_alpha(dqn_runs):
+    with pytest.raises(RLTeachError, match="no 'alpha' column"):
+        plots.temperature_plot(dqn_runs)
 
 
 def test_compare_variants_keeps_colours(dqn_runs, sac_logs):
