@@ -206,23 +206,26 @@ def draw_cartpole(env) -> np.ndarray:
     track = height - 100  # rows count down from the top
     img[track, :] = 0
     cart_x = x * scale + width / 2
-    top, bottom = track - 15 - 10, track + 15 - 10
-    left, right = cart_x - 25, cart_x + 25
-    rows = np.arange(height)[:, None]
-    cols = np.arange(width)[None, :]
-    cart = (rows >= top) & (rows < bottom) & (cols >= left) & (cols < right)
-    img[cart] = 0
-    axle_r, axle_c = track - 10 - 7.5, cart_x
+    top, bottom = track - 25, track + 5
+    left = int(np.clip(round(cart_x - 25), 0, width))
+    right = int(np.clip(round(cart_x + 25), 0, width))
+    img[top:bottom, left:right] = 0
+    axle_r, axle_c = track - 17.5, cart_x
     tip_r = axle_r - pole_len * np.cos(theta)
     tip_c = axle_c + pole_len * np.sin(theta)
-    # distance of each pixel to the pole's centre line (a segment)
+    # pixels within 5 px of the pole's centre line, in its bounding box
+    r0 = int(np.clip(np.floor(min(axle_r, tip_r) - 6), 0, height))
+    r1 = int(np.clip(np.ceil(max(axle_r, tip_r) + 6), 0, height))
+    c0 = int(np.clip(np.floor(min(axle_c, tip_c) - 6), 0, width))
+    c1 = int(np.clip(np.ceil(max(axle_c, tip_c) + 6), 0, width))
+    rows = np.arange(r0, r1, dtype=np.float64)[:, None] - axle_r
+    cols = np.arange(c0, c1, dtype=np.float64)[None, :] - axle_c
     dr, dc = tip_r - axle_r, tip_c - axle_c
-    t = ((rows - axle_r) * dr + (cols - axle_c) * dc) / (dr**2 + dc**2)
-    t = np.clip(t, 0.0, 1.0)
-    dist2 = (rows - axle_r - t * dr) ** 2 + (cols - axle_c - t * dc) ** 2
-    img[dist2 <= 25.0] = (202, 152, 101)
-    axle = (rows - axle_r) ** 2 + (cols - axle_c) ** 2 <= 25.0
-    img[axle] = (129, 132, 203)
+    t = np.clip((rows * dr + cols * dc) / (dr**2 + dc**2), 0.0, 1.0)
+    dist2 = (rows - t * dr) ** 2 + (cols - t * dc) ** 2
+    box = img[r0:r1, c0:c1]
+    box[dist2 <= 25.0] = (202, 152, 101)
+    box[rows**2 + cols**2 <= 25.0] = (129, 132, 203)
     return img
 
 
@@ -450,6 +453,9 @@ class _Player:
                 bar.set_postfix(
                     episode=ep + 1, ret=f"{_episode_return(record, ep):.1f}"
                 )
+        if bar is not None:  # episodes may end before their time limit
+            bar.total = bar.n
+            bar.refresh()
 
     def close(self) -> None:
         if self.camera is not None:
