@@ -28,6 +28,7 @@ commands:
   train ALGO     train an agent (ALGO: dqn, sac, ddpg, td3); every config
                  field is a flag: `rlteach train dqn --help` lists them
   eval PATH      evaluate a run folder or checkpoint
+  plot RUN...    plot learning curves of run folders to a PNG
   render PATH    write a video of a run folder, checkpoint or `random`
   book           execute the chapters and build the HTML book
   assign         build or grade the classroom assignments
@@ -154,6 +155,38 @@ def cmd_eval(argv: list[str]) -> int:
     return 0
 
 
+def cmd_plot(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(
+        prog="rlteach plot",
+        description="Plot learning curves of run folders (mean over the "
+        "runs, with a bootstrap band when there are several).",
+    )
+    parser.add_argument("runs", nargs="+", help="run folders")
+    parser.add_argument(
+        "--y",
+        default="eval_mean",
+        help="log column: eval_mean, episode_return, loss, alpha, ...",
+    )
+    parser.add_argument(
+        "--out", default=None, help="image file (default: RUN/curve.png)"
+    )
+    parser.add_argument("--label", default=None)
+    args = parser.parse_args(argv)
+    from pathlib import Path
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from rlteach import plots
+
+    label = args.label or Path(args.runs[0]).name
+    ax = plots.learning_curves({label: args.runs}, y=args.y)
+    out = Path(args.out or Path(args.runs[0]) / "curve.png")
+    ax.figure.savefig(out, dpi=120)
+    print(f"wrote {out}")
+    return 0
+
+
 def _delegate(module_name: str, argv: list[str]) -> int:
     try:
         module = importlib.import_module(module_name)
@@ -172,6 +205,7 @@ def _delegate(module_name: str, argv: list[str]) -> int:
 COMMANDS = {
     "train": cmd_train,
     "eval": cmd_eval,
+    "plot": cmd_plot,
     "render": lambda argv: _delegate("rlteach.render", argv),
     "book": lambda argv: _delegate("rlteach.book", argv),
     "assign": lambda argv: _delegate("rlteach.assign", argv),

@@ -350,8 +350,10 @@ class DQNAgent:
         self.target_net = self._build(obs_shape)
         targets.hard_update(self.target_net, self.q_net)
         self.target_net.requires_grad_(False)
+        # fused=True: one kernel for the whole update instead of a loop of
+        # small ops per parameter tensor (several times faster on CPU).
         self.optimizer = torch.optim.Adam(
-            self.q_net.parameters(), lr=cfg.lr, eps=cfg.adam_eps
+            self.q_net.parameters(), lr=cfg.lr, eps=cfg.adam_eps, fused=True
         )
         self.z = (
             distributional.support(cfg.v_min, cfg.v_max, cfg.n_atoms)

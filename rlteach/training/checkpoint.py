@@ -1,7 +1,8 @@
 """Checkpoints: save atomically, load safely, say clearly what is wrong.
 
-A checkpoint is one ``torch.save`` of a dict of tensors, numpy arrays and
-plain Python values. Loading uses ``torch.load(weights_only=True)``, which
+A checkpoint is one ``torch.save`` of a dict of tensors and plain Python
+values (numbers, strings, bytes, lists, dicts; numpy arrays are stored as
+tensors, since ``weights_only`` loading refuses them). Loading uses ``torch.load(weights_only=True)``, which
 refuses arbitrary pickled objects: a checkpoint from the internet cannot
 run code on your machine.
 """
