@@ -592,6 +592,44 @@ def _require_jupyter_book() -> None:
         ) from None
 
 
+# MathJax 3 files that a page needs: the combined TeX component, its fonts,
+# the TeX extensions it autoloads and its menu. They come from the
+# ``django-static-mathjax`` wheel (plain static files, no Django needed).
+_MATHJAX_FILES = (
+    "tex-mml-chtml.js",
+    "output/chtml/fonts/woff-v2",
+    "input/tex/extensions",
+    "ui",
+    "a11y",
+)
+
+
+def _local_mathjax() -> Path | None:
+    """MathJax's es5 folder if a local copy is installed, else None."""
+    import importlib.util
+
+    spec = importlib.util.find_spec("mathjax")
+    if spec is None or not spec.submodule_search_locations:
+        return None
+    for location in spec.submodule_search_locations:
+        es5 = Path(location) / "static" / "mathjax" / "es5"
+        if (es5 / "tex-mml-chtml.js").is_file():
+            return es5
+    return None
+
+
+def _copy_mathjax(es5: Path, html: Path) -> None:
+    """Copy the MathJax files the pages load into ``_static/mathjax``."""
+    dest = html / "_static" / "mathjax"
+    for rel in _MATHJAX_FILES:
+        src = es5 / rel
+        if src.is_dir():
+            shutil.copytree(src, dest / rel, dirs_exist_ok=True)
+        elif src.is_file():
+            (dest / rel).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(src, dest / rel)
+
+
 def build_html(
     book: str | os.PathLike | None = None,
     out: str | os.PathLike | None = None,
@@ -634,6 +672,14 @@ def build_html(
     excluded = list(execute_cfg.get("exclude_patterns") or [])
     execute_cfg["exclude_patterns"] = excluded + list(no_execute)
     config["execute"] = execute_cfg
+    # Equations render offline when a local MathJax is installed (the
+    # `book` extra has one); otherwise pages load MathJax from its CDN.
+    mathjax = _local_mathjax()
+    if mathjax is not None:
+        sphinx_cfg = dict(config.get("sphinx") or {})
+        sphinx_cfg["config"] = dict(sphinx_cfg.get("config") or {})
+        sphinx_cfg["config"]["mathjax_path"] = "mathjax/tex-mml-chtml.js"
+        config["sphinx"] = sphinx_cfg
     out.mkdir(parents=True, exist_ok=True)
     import yaml
 
@@ -670,6 +716,8 @@ def build_html(
             if html.exists():
                 shutil.rmtree(html)
             shutil.move(str(staging / "_build" / "html"), html)
+    if mathjax is not None and proc.returncode == 0:
+        _copy_mathjax(mathjax, out / "html")
     text = _ANSI_RE.sub("", log_path.read_text(errors="replace"))
     warnings = [
         line.strip()

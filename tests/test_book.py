@@ -135,8 +135,12 @@ def test_html_builds_offline_without_executing(tmp_path):
         for label in labels:
             assert f'id="equation-{label}"' in page, (entry, label)
     notation = (html / "notation.html").read_text(encoding="utf-8")
-    assert "mathjax" in notation.lower()
     assert r"\gamma" in notation
+    # MathJax is served from the build itself: equations render offline
+    assert 'src="_static/mathjax/tex-mml-chtml.js"' in notation
+    assert (html / "_static" / "mathjax" / "tex-mml-chtml.js").is_file()
+    fonts = html / "_static" / "mathjax" / "output" / "chtml" / "fonts"
+    assert any(fonts.rglob("*.woff"))
 
 
 # --------------------------------------------------------------------------
