@@ -762,6 +762,13 @@ def _parser() -> argparse.ArgumentParser:
         help=f"seconds per chapter (default {CHAPTER_TIMEOUT:.0f})",
     )
     p.add_argument(
+        "--jobs",
+        type=int,
+        default=1,
+        help="chapters executed at once, each kernel on one thread "
+        "(default 1; 2 suits a two-core machine)",
+    )
+    p.add_argument(
         "--keep-going",
         action="store_true",
         help="after a chapter fails, execute the rest and build anyway "
@@ -794,12 +801,61 @@ def _select(entries: list[str], spec: str | None) -> list[str]:
     return chosen
 
 
+def _execute_job(path: str, timeout: float, cwd: str, threads: int | None):
+    """One chapter, in a worker process: (notebook JSON, seconds) or the
+    ChapterError's message."""
+    import nbformat
+
+    try:
+        nb, seconds = execute(path, timeout=timeout, cwd=cwd, threads=threads)
+    except ChapterError as exc:
+        return False, str(exc), 0.0
+    return True, nbformat.writes(nb), seconds
+
+
+def _run_all(book: Path, entries: list[str], timeout: float, jobs: int):
+    """Execute ``entries``, yielding ``(entry, (nb, seconds))`` or
+    ``(entry, ChapterError)`` as each finishes; ``jobs`` at a time."""
+    if jobs <= 1:
+        for entry in entries:
+            try:
+                yield entry, execute(_source(book, entry), timeout, cwd=book)
+            except ChapterError as exc:
+                yield entry, exc
+        return
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    import nbformat
+
+    pool = ProcessPoolExecutor(
+        max_workers=jobs, mp_context=multiprocessing.get_context("spawn")
+    )
+    try:
+        futures = {
+            pool.submit(
+                _execute_job, str(_source(book, e)), timeout, str(book), 1
+            ): e
+            for e in entries
+        }
+        for future in as_completed(futures):
+            ok, payload, seconds = future.result()
+            if ok:
+                nb = nbformat.reads(payload, as_version=4)
+                yield futures[future], (nb, seconds)
+            else:
+                yield futures[future], ChapterError(payload)
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """``rlteach book``: execute the chapters, then build the HTML."""
     args = _parser().parse_args(list(sys.argv[1:] if argv is None else argv))
     require(
         args.timeout > 0, f"--timeout must be > 0 seconds, got {args.timeout}"
     )
+    require(args.jobs >= 1, f"--jobs must be >= 1, got {args.jobs}")
     _require_jupyter_book()
     _tools()
     from tqdm.auto import tqdm
@@ -832,26 +888,30 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     failures: list[ChapterError] = []
     total = 0.0
-    bar = tqdm(chosen, unit="chapter", desc="executing", dynamic_ncols=True)
-    for entry in bar:
-        bar.set_postfix_str(entry)
-        path = _source(book, entry)
-        try:
-            nb, seconds = execute(path, timeout=args.timeout, cwd=book)
-        except ChapterError as exc:
-            bar.write(f"{entry:<22} FAILED")
-            if not args.keep_going:
-                bar.close()
-                raise
-            failures.append(exc)
-            continue
-        total += seconds
-        _store(book, path, nb, seconds)
-        bar.write(f"{entry:<22} {seconds:7.1f} s")
-    bar.close()
+    started = time.monotonic()
+    bar = tqdm(
+        total=len(chosen), unit="chapter", desc="executing", dynamic_ncols=True
+    )
+    try:
+        for entry, result in _run_all(book, chosen, args.timeout, args.jobs):
+            if isinstance(result, ChapterError):
+                bar.write(f"{entry:<22} FAILED")
+                if not args.keep_going:
+                    raise result
+                failures.append(result)
+            else:
+                nb, seconds = result
+                total += seconds
+                _store(book, _source(book, entry), nb, seconds)
+                bar.write(f"{entry:<22} {seconds:7.1f} s")
+            bar.update(1)
+    finally:
+        bar.close()
     if chosen:
         print(
-            f"executed {len(chosen) - len(failures)} chapters in {total:.0f} s"
+            f"executed {len(chosen) - len(failures)} chapters "
+            f"({total:.0f} s of kernel time) in "
+            f"{time.monotonic() - started:.0f} s"
         )
 
     uncached = [

@@ -259,7 +259,8 @@ def test_execute_enforces_the_chapter_budget(tmp_path):
 
 def test_rlteach_book_executes_then_builds_from_the_cache(tmp_path, capsys):
     root = _small_book(tmp_path, {"01_demo": DEMO})
-    assert book.main(["--book", str(root)]) == 0
+    # --jobs 2 executes in worker processes; the outputs come back whole
+    assert book.main(["--book", str(root), "--jobs", "2"]) == 0
     out = capsys.readouterr().out
     assert "HTML book:" in out
     html = root / "_build" / "html"
@@ -299,6 +300,8 @@ def test_rlteach_book_rejects_unknown_chapters(tmp_path):
         book.main(["--book", str(root), "--chapters", "07"])
     with pytest.raises(RLTeachError, match="timeout"):
         book.main(["--book", str(root), "--timeout", "0"])
+    with pytest.raises(RLTeachError, match="--jobs"):
+        book.main(["--book", str(root), "--jobs", "0"])
     (root / "_toc.yml").write_text(
         "format: jb-book\nroot: intro\nchapters:\n  - file: 01_broken\n"
         "  - file: 02_later\n"
