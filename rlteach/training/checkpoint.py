@@ -2,9 +2,9 @@
 
 A checkpoint is one ``torch.save`` of a dict of tensors and plain Python
 values (numbers, strings, bytes, lists, dicts; numpy arrays are stored as
-tensors, since ``weights_only`` loading refuses them). Loading uses ``torch.load(weights_only=True)``, which
-refuses arbitrary pickled objects: a checkpoint from the internet cannot
-run code on your machine.
+tensors, since ``weights_only`` loading refuses them). Loading uses
+``torch.load(weights_only=True)``, which refuses arbitrary pickled
+objects: a checkpoint from the internet cannot run code on your machine.
 """
 
 from __future__ import annotations
