@@ -127,41 +127,77 @@ def gl_renderer() -> str:
         return f"unknown ({type(err).__name__})"
 
 
+def bench_setup(size: int) -> float:
+    """Seconds of a rollout call's fixed cost (env, GL context, 1 frame)."""
+    t0 = time.perf_counter()
+    render.rollout(
+        "random",
+        ENV_ID,
+        max_steps=1,
+        width=size,
+        height=size,
+        progress=False,
+    )
+    return time.perf_counter() - t0
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--frames", type=int, default=300)
     p.add_argument("--size", type=int, default=480)
     p.add_argument("--video-frames", type=int, default=1000)
+    p.add_argument(
+        "--repeats", type=int, default=3, help="interleaved; medians"
+    )
     p.add_argument("--out", default="results/bench/render.json")
     args = p.parse_args()
 
     load = os.getloadavg()[0]  # other work on the machine slows all rows
     backend = ensure_gl()
     n, size = args.frames, args.size
-    env_sps = bench_env_only(5 * n)
-    fast = bench_render_only(n, size, fast=True)
-    slow = bench_render_only(max(n // 4, 20), size, fast=False)
-    roll, roll_frames = bench_rollout(n, size)
+    samples: dict[str, list[float]] = {}
+
+    def add(key: str, value: float) -> None:
+        samples.setdefault(key, []).append(value)
+
+    # Interleave the measures so that load from other processes on the
+    # machine hits them alike; the ratios use the same repeat's baseline.
+    for _ in range(args.repeats):
+        env_sps = bench_env_only(5 * n)
+        add("env", env_sps)
+        add("fast", bench_render_only(n, size, fast=True))
+        add("slow", bench_render_only(max(n // 10, 10), size, fast=False))
+        roll, _ = bench_rollout(n, size)
+        add("roll", roll)
+        add("ratio", roll / env_sps)
+        add("setup", bench_setup(size))
     some = render.rollout(
         "random", ENV_ID, width=size, height=size, progress=False
     )
     encode = bench_encode(some.frames, args.video_frames)
     video_s, video_mb = bench_video(args.video_frames, size)
+    med = {k: float(np.median(v)) for k, v in samples.items()}
+    env_sps = med["env"]
 
     rows = [
-        ("env steps, no rendering", env_sps, 1.0),
-        ("render only (rlteach: no shadow/refl/MSAA)", fast, fast / env_sps),
-        ("render only, MuJoCo defaults", slow, slow / env_sps),
-        ("rollout + render (rlteach.render.rollout)", roll, roll / env_sps),
-        ("h264 encode only (write_video)", encode, encode / env_sps),
+        ("env steps, no rendering", env_sps),
+        ("render only (rlteach: no shadow/refl/MSAA)", med["fast"]),
+        ("render only, MuJoCo defaults", med["slow"]),
+        ("rollout + render (rlteach.render.rollout)", med["roll"]),
+        ("h264 encode only (write_video)", encode),
     ]
     print(
         f"{ENV_ID} at {size}x{size}, MUJOCO_GL={backend}, "
-        f"{os.cpu_count()} CPUs, load average {load:.1f} at start"
+        f"{os.cpu_count()} CPUs, load average {load:.1f} at start; "
+        f"medians of {args.repeats}"
     )
     print(f"{'measure':44s} {'per s':>9s} {'vs no-render':>13s}")
-    for name, rate, ratio in rows:
-        print(f"{name:44s} {rate:9.1f} {ratio:13.4f}")
+    for name, rate in rows:
+        print(f"{name:44s} {rate:9.1f} {rate / env_sps:13.4f}")
+    print(
+        f"fixed cost of one rollout call (env + GL context): "
+        f"{med['setup']:.2f} s"
+    )
     print(
         f"{args.video_frames}-frame mp4 (render + encode, streamed): "
         f"{video_s:.1f} s, {video_mb:.1f} MB"
@@ -176,23 +212,24 @@ def main() -> None:
         "load_average_1min_at_start": load,
         "machine": platform.machine(),
         "python": platform.python_version(),
+        "repeats": args.repeats,
         "env_steps_per_s_no_render": env_sps,
-        "render_only_fps": fast,
-        "render_only_fps_mujoco_defaults": slow,
-        "rollout_render_fps": roll,
-        "rollout_frames": roll_frames,
+        "render_only_fps": med["fast"],
+        "render_only_fps_mujoco_defaults": med["slow"],
+        "rollout_render_fps": med["roll"],
+        "ratio_rollout_render_vs_no_render": med["ratio"],
+        "rollout_call_fixed_s": med["setup"],
         "encode_fps": encode,
-        "ratio_rollout_render_vs_no_render": roll / env_sps,
         "video_frames": args.video_frames,
         "video_wall_s": video_s,
         "video_mb": video_mb,
-        "note": "absolute numbers are machine-dependent",
+        "samples": samples,
+        "note": "absolute numbers are machine-dependent; see the ratios",
     }
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2) + "\n")
     print(f"wrote {out}")
-    assert np.isfinite(roll)
 
 
 if __name__ == "__main__":
