@@ -18,7 +18,9 @@ What a frame shows depends on the environment:
   pixels with a tracking camera that follows the torso; shadows,
   reflections and multisample antialiasing are off (together they cost
   about 10x the frame rate on a CPU rasteriser).
-- Anything else (CartPole, ...): the environment's ``rgb_array`` image.
+- Anything else: the environment's ``rgb_array`` image. CartPole's needs
+  pygame (``gymnasium[classic-control]``); without it the same picture is
+  drawn with numpy (:func:`draw_cartpole`).
 
 gymnasium's own ``MujocoRenderer`` is not used for MuJoCo: it fixes the
 size when the environment is made, forces a free (not tracking) camera
