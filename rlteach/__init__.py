@@ -6,6 +6,7 @@ import os
 # only EGL or OSMesa work. Choose EGL unless the user already chose, before
 # anything imports mujoco. ``rlteach.render`` falls back to OSMesa and says
 # what to install when neither works.
+_MUJOCO_GL_FROM_USER = "MUJOCO_GL" in os.environ
 os.environ.setdefault("MUJOCO_GL", "egl")
 if os.environ["MUJOCO_GL"] in ("egl", "osmesa"):
     os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
