@@ -914,8 +914,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             f"{time.monotonic() - started:.0f} s"
         )
 
+    # scan again: a chapter written meanwhile must not be executed by the
+    # build either
     uncached = [
-        f"{e}.md" for e in notebooks if not _is_cached(book, _source(book, e))
+        f"{e}.md"
+        for e in toc_entries(book)
+        if is_notebook(_source(book, e))
+        and not _is_cached(book, _source(book, e))
     ]
     if uncached:
         print(
