@@ -224,3 +224,18 @@ def test_epsilon_schedule_and_noisy_turns_it_off(tmp_path):
     assert agent.epsilon(start + 1_000) == pytest.approx(0.1)
     noisy = dqn.DQNAgent(dataclass_replace(cfg, noisy=True), (4,), 2)
     assert noisy.epsilon(start) == 0.0
+
+
+def test_tensorboard_events_are_written(tmp_path):
+    record = dqn.train(tiny(tmp_path, tensorboard=True))
+    events = list((record.run_dir / "tb").glob("events.out.tfevents.*"))
+    assert events and events[0].stat().st_size > 0
+    from tensorboard.backend.event_processing.event_accumulator import (
+        EventAccumulator,
+    )
+
+    acc = EventAccumulator(str(record.run_dir / "tb"))
+    acc.Reload()
+    assert "eval/mean_return" in acc.Tags()["scalars"]
+    steps = [e.step for e in acc.Scalars("eval/mean_return")]
+    assert steps == record.eval_steps
