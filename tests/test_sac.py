@@ -274,6 +274,14 @@ def test_tiny_run_writes_log_with_seed_metrics(tmp_path):
     assert record.run_dir == tmp_path / "run"
 
 
+def test_stop_return_ends_the_run_at_the_first_good_evaluation(tmp_path):
+    record = sac.train(tiny(tmp_path, stop_return=-1e9))
+    assert record.steps == 100 and record.eval_steps == [100]
+    assert (record.run_dir / "checkpoints" / "final.pt").exists()
+    with pytest.raises(RLTeachError, match="stop_return"):
+        tiny(tmp_path, stop_return=math.nan).validate()
+
+
 def test_resume_continues_exactly(tmp_path):
     common = dict(
         total_steps=400,

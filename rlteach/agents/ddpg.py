@@ -126,6 +126,9 @@ class DDPGConfig:
     """Episodes per evaluation, without exploration noise."""
     eval_max_steps: int | None = None
     """Cap on steps per evaluation episode (None: play it out)."""
+    stop_return: float | None = None
+    """End the run at the first evaluation whose mean return reaches this
+    (None: always run ``total_steps``)."""
 
     device: str = "cpu"
     """Torch device of the networks: "cpu", "cuda" or "auto"."""

@@ -158,6 +158,9 @@ class SACConfig:
     """Episodes per evaluation, with the deterministic (mean) action."""
     eval_max_steps: int | None = None
     """Cap on steps per evaluation episode (None: play it out)."""
+    stop_return: float | None = None
+    """End the run at the first evaluation whose mean return reaches this
+    (None: always run ``total_steps``)."""
 
     device: str = "cpu"
     """Torch device of the networks: "cpu", "cuda" or "auto"."""
@@ -255,6 +258,10 @@ def validate_common(cfg: Any) -> None:
     )
     require(cfg.eval_episodes >= 0, "eval_episodes must be >= 0")
     require(cfg.checkpoint_every >= 1, "checkpoint_every must be >= 1")
+    require(
+        cfg.stop_return is None or math.isfinite(cfg.stop_return),
+        f"stop_return must be a finite float or None, got {cfg.stop_return}",
+    )
     require(
         cfg.device in ("cpu", "cuda", "auto")
         or cfg.device.startswith("cuda:"),
@@ -682,8 +689,10 @@ def train_loop(
     ``gradient_steps`` gradient steps. Every ``eval_every_episodes``
     training episodes, evaluate ``eval_episodes`` episodes with the
     deterministic action (the seed's protocol); the run also ends with an
-    evaluation. Metrics stay on the device and are averaged into one log
-    row per training episode (the only host sync of the learning side);
+    evaluation. With ``stop_return`` set, the run ends (as a finished run)
+    at the first evaluation that reaches it. Metrics stay on the device
+    and are averaged into one log row per training episode (the only host
+    sync of the learning side);
     ``steps_per_sec`` counts training wall time only, evaluations
     excluded.
     """
@@ -740,7 +749,7 @@ def train_loop(
 
     eval_seconds = 0.0
 
-    def run_eval() -> None:
+    def run_eval() -> float:
         nonlocal eval_seconds
         t = time.perf_counter()
         mean, std, _ = evaluate(
@@ -757,6 +766,7 @@ def train_loop(
         if tb is not None:
             tb.add_scalar("eval/mean_return", mean, step)
         bar.set_postfix({**postfix(mean, speed), "eval": f"{mean:.1f}"})
+        return mean
 
     obs, _ = env.reset(seed=episode_seed(cfg.seed, episode))
     ep_return, ep_length, recent = 0.0, 0, deque(maxlen=20)
@@ -769,7 +779,7 @@ def train_loop(
         cfg.total_steps, step, f"{algo} {cfg.env_id}", disable=not cfg.progress
     )
     t0, t0_step = time.perf_counter(), step
-    speed, checkpoint_due = 0.0, False
+    speed, checkpoint_due, solved = 0.0, False, False
     while step < cfg.total_steps:
         if step < cfg.learning_starts:
             action = agent.random_action()
@@ -817,7 +827,10 @@ def train_loop(
             n_updates = 0
             bar.set_postfix(postfix(float(np.mean(recent)), speed))
             if cfg.eval_episodes and episode % cfg.eval_every_episodes == 0:
-                run_eval()
+                mean = run_eval()
+                solved = (
+                    cfg.stop_return is not None and mean >= cfg.stop_return
+                )
             obs, _ = env.reset(seed=episode_seed(cfg.seed, episode))
             ep_return, ep_length = 0.0, 0
             # Checkpoints are taken at episode boundaries only, so that a
@@ -830,9 +843,9 @@ def train_loop(
                 step // cfg.checkpoint_every + 1
             ) * cfg.checkpoint_every
         bar.update(1)
-        if stopping and episode_ended:
+        if solved or (stopping and episode_ended):
             break
-    if step >= cfg.total_steps:
+    if step >= cfg.total_steps or solved:
         if cfg.eval_episodes and (not eval_steps or eval_steps[-1] != step):
             run_eval()
         save(final=True)
