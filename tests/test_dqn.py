@@ -239,3 +239,10 @@ def test_tensorboard_events_are_written(tmp_path):
     assert "eval/mean_return" in acc.Tags()["scalars"]
     steps = [e.step for e in acc.Scalars("eval/mean_return")]
     assert steps == record.eval_steps
+
+
+def test_stop_return_ends_the_run_at_the_first_good_evaluation(tmp_path):
+    # CartPole returns are >= 1, so the first evaluation always "solves".
+    record = dqn.train(tiny(tmp_path, stop_return=1.0))
+    assert record.steps == 150 and record.eval_steps == [150]
+    assert (record.run_dir / "checkpoints" / "final.pt").exists()

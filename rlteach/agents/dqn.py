@@ -164,6 +164,9 @@ class DQNConfig:
     """Episodes per evaluation, greedy actions, unclipped full games."""
     eval_max_steps: int | None = None
     """Cap on steps per evaluation episode (None: play it out)."""
+    stop_return: float | None = None
+    """End the run (as finished) at the first evaluation whose mean return
+    reaches this (None: always run ``total_steps``)."""
 
     run_dir: str | None = None
     """Where the run folder goes (default: runs/dqn-<env>-s<seed>)."""
@@ -242,6 +245,10 @@ class DQNConfig:
         require(self.eval_every >= 1, "eval_every must be >= 1")
         require(self.eval_episodes >= 0, "eval_episodes must be >= 0")
         require(self.checkpoint_every >= 1, "checkpoint_every must be >= 1")
+        require(
+            self.stop_return is None or math.isfinite(self.stop_return),
+            f"stop_return must be a finite number, got {self.stop_return}",
+        )
         return self
 
     def default_run_dir(self) -> Path:
@@ -644,7 +651,7 @@ def train(
         cfg.total_steps, step, f"dqn {cfg.env_id}", disable=not cfg.progress
     )
     t0, t0_step = time.perf_counter(), step
-    speed, checkpoint_due = 0.0, False
+    speed, checkpoint_due, solved = 0.0, False, False
     while step < cfg.total_steps:
         eps = agent.epsilon(step)
         if step < cfg.learning_starts:
@@ -718,6 +725,7 @@ def train(
             if tb is not None:
                 tb.add_scalar("eval/mean_return", mean, step)
             bar.set_postfix({**postfix(mean, speed), "eval": f"{mean:.1f}"})
+            solved = cfg.stop_return is not None and mean >= cfg.stop_return
         if checkpoint_due or (stopping and episode_ended):
             save()
             checkpoint_due = False
@@ -725,10 +733,10 @@ def train(
                 step // cfg.checkpoint_every + 1
             ) * cfg.checkpoint_every
         bar.update(1)
-        if stopping and episode_ended:
+        if solved or (stopping and episode_ended):
             break
     bar.close()
-    if step >= cfg.total_steps:
+    if step >= cfg.total_steps or solved:
         save(final=True)
     log.close()
     if tb is not None:
