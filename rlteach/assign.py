@@ -13,7 +13,8 @@ and tests, public and hidden, each worth some points. This module
   database, a time limit on every cell and every test, and a per-test
   score table;
 - provides the helpers the tests call inside the grading kernel
-  (:func:`call`, :func:`expect_close`, :func:`expect`), which turn a wrong
+  (:func:`call`, :func:`expect_close`, :func:`expect_shape`,
+  :func:`expect`), which turn a wrong
   answer, an exception or an infinite loop into a message that says which
   case failed and what was expected.
 
@@ -64,6 +65,7 @@ __all__ = [
     "call",
     "expect",
     "expect_close",
+    "expect_shape",
     "format_report",
     "grade",
     "main",
@@ -132,20 +134,37 @@ def _code_names(code: types.CodeType) -> set[str]:
     return names
 
 
-def _uses(fn: Any, reference: Any) -> bool:
-    """Whether ``fn`` is, or names, the library's ``reference``."""
+def _library_use(fn: Any, name: str, references: Sequence[Any]) -> str:
+    """The library object that ``fn`` is or names, or ``""``.
+
+    Caught: one of ``references``, or any ``rlteach`` object called
+    ``name``, bound globally, in a closure, reached through a module
+    attribute, or imported inside ``fn``. A deterrent, not a proof.
+    """
     fn = inspect.unwrap(fn)
-    if fn is reference:
-        return True
-    if isinstance(fn, type):  # a class: look at its methods
-        return any(
-            _uses(v, reference)
-            for v in vars(fn).values()
-            if inspect.isfunction(v)
+
+    def offending(obj: Any) -> bool:
+        if any(obj is r for r in references):
+            return True
+        module = getattr(obj, "__module__", None) or ""
+        return (
+            getattr(obj, "__name__", None) == name
+            and (module == "rlteach" or module.startswith("rlteach."))
+            and obj is not fn
         )
+
+    if offending(fn):
+        return f"{fn.__module__}.{fn.__qualname__}"
+    if isinstance(fn, type):  # a class: look at its methods
+        for v in vars(fn).values():
+            if inspect.isfunction(v):
+                found = _library_use(v, name, references)
+                if found:
+                    return found
+        return ""
     code = getattr(fn, "__code__", None)
     if code is None:
-        return False
+        return ""
     names = _code_names(code)
     scope = dict(getattr(fn, "__globals__", {}))
     for cell_name, cell in zip(
@@ -153,15 +172,19 @@ def _uses(fn: Any, reference: Any) -> bool:
     ):
         with contextlib.suppress(ValueError):
             scope[cell_name] = cell.cell_contents
-    for name in names:
-        obj = scope.get(name)
-        if obj is reference:
-            return True
-        if isinstance(obj, types.ModuleType) and any(
-            getattr(obj, attr, None) is reference for attr in names
-        ):
-            return True
-    return False
+    wanted = {name} | {getattr(r, "__name__", "") for r in references}
+    for n in names:
+        obj = scope.get(n)
+        candidates = [obj]
+        if isinstance(obj, types.ModuleType):
+            candidates += [getattr(obj, a, None) for a in names]
+        for c in candidates:
+            if c is not None and offending(c):
+                return f"{c.__module__}.{c.__qualname__}"
+        # `from rlteach.x import f` or `import rlteach.x` inside fn
+        if (n == "rlteach" or n.startswith("rlteach.")) and wanted & names:
+            return f"{n}.{sorted(wanted & names)[0]}"
+    return ""
 
 
 def _copy_arg(x: Any) -> Any:
@@ -202,7 +225,8 @@ def call(
 
     Every failure becomes an ``AssertionError`` whose message names the
     case: ``fn`` missing (the cell was not run, or renamed), ``fn`` being
-    or calling the library's ``reference`` (the point is to write it),
+    or calling the library's ``reference``, or any ``rlteach`` function
+    called ``name`` (the point is to write it),
     ``fn`` raising, or ``fn`` not returning within the time limit (the
     ``RLTEACH_ASSIGN_TIMEOUT`` variable, set by the grader).
 
@@ -218,8 +242,9 @@ def call(
         ``copy_args`` is false.
     case : str
         What this case checks, for the failure message.
-    reference : callable, optional
-        The library's implementation, which ``fn`` must not be or call.
+    reference : callable or tuple of callables, optional
+        The library's implementation (and helpers), which ``fn`` must not
+        be or call.
     """
     if fn is None:
         raise AssertionError(
@@ -230,10 +255,12 @@ def call(
         raise AssertionError(
             f"`{name}` must be a function, but it is a {type(fn).__name__}"
         )
-    if reference is not None and _uses(fn, reference):
+    refs = reference if isinstance(reference, tuple | list) else [reference]
+    used = _library_use(fn, name, [r for r in refs if r is not None])
+    if used:
         raise AssertionError(
-            f"`{name}` uses the library's own `{reference.__qualname__}`: "
-            "write the computation yourself"
+            f"`{name}` uses the library's own `{used}`: write the "
+            "computation yourself"
         )
     if copy_args:
         args = tuple(_copy_arg(a) for a in args)
@@ -260,6 +287,28 @@ def expect(condition: Any, message: str) -> None:
         raise AssertionError(message)
 
 
+def expect_shape(
+    got: Any, shape: Sequence[int], case: str, what: str = "the result"
+) -> None:
+    """Fail unless ``got`` is an array or tensor of exactly ``shape``."""
+    if got is None:
+        raise AssertionError(
+            f"{case}: {what} is None; return a value (is the `...` stub "
+            "still there, or a `return` missing?)"
+        )
+    actual = getattr(got, "shape", None)
+    if actual is None:
+        raise AssertionError(
+            f"{case}: {what} should be a tensor or array of shape "
+            f"{tuple(shape)}, got a {type(got).__name__}"
+        )
+    if tuple(actual) != tuple(shape):
+        raise AssertionError(
+            f"{case}: {what} has shape {tuple(actual)}, expected "
+            f"{tuple(shape)}"
+        )
+
+
 def _as_array(x: Any):
     import numpy as np
 
@@ -271,9 +320,10 @@ def _as_array(x: Any):
 def _show(a) -> str:
     import numpy as np
 
-    return np.array2string(
+    text = np.array2string(
         a, precision=4, suppress_small=True, max_line_width=72, threshold=16
-    ).replace("\n", " ")
+    )
+    return re.sub(r"\s+", " ", text)
 
 
 def expect_close(
@@ -319,8 +369,10 @@ def expect_close(
     bad_nan = ~np.isfinite(g) & np.isfinite(e)
     if bad_nan.any():
         idx = tuple(int(i) for i in np.argwhere(bad_nan)[0])
+        shown = idx[0] if len(idx) == 1 else idx
+        where = f" at index {shown}" if idx else ""
         raise AssertionError(
-            f"{case}: {what} has {g[idx]} at index {idx} where "
+            f"{case}: {what} has {g[idx]}{where} where "
             f"{e[idx]:.6g} is expected (a log of 0, or an overflow?)"
         )
     close = np.isclose(g, e, atol=atol, rtol=rtol, equal_nan=True)
@@ -328,9 +380,10 @@ def expect_close(
         idx = tuple(int(i) for i in np.argwhere(~close)[0])
         err = float(np.nanmax(np.abs(g - e)))
         detail = ""
-        if e.size <= 16:
+        if 1 < e.size <= 8:
             detail = f"; expected {_show(e)}, got {_show(g)}"
-        where = f" at index {idx}" if idx else ""
+        shown = idx[0] if len(idx) == 1 else idx
+        where = f" at index {shown}" if idx else ""
         raise AssertionError(
             f"{case}: {what} is wrong{where}: expected {e[idx]:.6g}, got "
             f"{g[idx]:.6g} (largest error {err:.3g}){detail}"
