@@ -940,6 +940,7 @@ def _kill_group(proc: subprocess.Popen) -> None:
 
 def _grade_kernel(
     submission: Path,
+    name: str,
     zip_path: Path,
     infos: list[_TestInfo],
     timeout: float,
@@ -952,12 +953,17 @@ def _grade_kernel(
     with tempfile.TemporaryDirectory(prefix="rlteach-grade-") as tmp:
         out = Path(tmp) / "result.json"
         log_path = Path(tmp) / "worker.log"
+        # under the name the notebook's otter cell expects, whatever the
+        # student called the file
+        (Path(tmp) / "submission").mkdir()
+        copy = Path(tmp) / "submission" / f"{name}.ipynb"
+        shutil.copyfile(submission, copy)
         cmd = [
             sys.executable,
             "-m",
             "rlteach.assign",
             "_run",
-            str(submission.resolve()),
+            str(copy),
             str(zip_path.resolve()),
             str(out),
             repr(float(timeout)),
@@ -1159,7 +1165,13 @@ def _run(
     if engine == "kernel":
         n_cells = sum(1 for c in job.nb.cells if c.get("cell_type") == "code")
         rows, notes, status = _grade_kernel(
-            job.path, job.zip_path, job.infos, timeout, cell_timeout, n_cells
+            job.path,
+            job.name,
+            job.zip_path,
+            job.infos,
+            timeout,
+            cell_timeout,
+            n_cells,
         )
     else:
         rows, notes, status = _grade_in_process(
@@ -1296,7 +1308,7 @@ def _cmd_list() -> int:
             float(p)
             for p in re.findall(r"^points:\s*([0-9.]+)\s*$", text, re.M)
         )
-        title = re.search(r"^# (.+)$", text, re.M)
+        title = re.search(r"^# (?!ASSIGNMENT|BEGIN|END)(.+)$", text, re.M)
         print(
             f"  {name:<16} {points:>5g} points  "
             f"{title.group(1) if title else ''}"
