@@ -387,6 +387,9 @@ def kernel_env(threads: int | None = None) -> dict[str, str]:
     if ignore not in warnings:
         env["PYTHONWARNINGS"] = ",".join(w for w in (warnings, ignore) if w)
     env.setdefault("PYDEVD_DISABLE_FILE_VALIDATION", "1")
+    # Text progress bars: a widget bar is stored in the executed chapter
+    # as its initial state ("0/6000") and the built HTML would show that.
+    env["RLTEACH_TEXT_PROGRESS"] = "1"
     if threads is not None:
         env.setdefault("OMP_NUM_THREADS", str(threads))
     return env

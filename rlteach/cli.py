@@ -38,8 +38,8 @@ examples:
   rlteach train dqn --preset cartpole
   rlteach train dqn --preset pong --variant rainbow
   rlteach train sac --env Hopper-v5 --preset seed --alpha auto
-  rlteach eval runs/dqn-CartPole-v1-s0 --episodes 10
-  rlteach render runs/dqn-CartPole-v1-s0 --out cartpole.mp4
+  rlteach eval runs/dqn-CartPole-v1-nature-s0 --episodes 10
+  rlteach render runs/dqn-CartPole-v1-nature-s0 --out cartpole.mp4
 """
 
 

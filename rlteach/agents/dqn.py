@@ -251,9 +251,21 @@ class DQNConfig:
         )
         return self
 
+    def variant_tag(self) -> str:
+        """The extensions switched on, e.g. ``double-dueling-n3``."""
+        flags = ["double", "dueling", "noisy", "prioritized"]
+        on = [f for f in flags if getattr(self, f)]
+        if self.distributional:
+            on.append("c51")
+        if self.n_step > 1:
+            on.append(f"n{self.n_step}")
+        return "-".join(on) or "nature"
+
     def default_run_dir(self) -> Path:
+        """``run_dir``, or runs/dqn-<env>-<variant tag>-s<seed>."""
         env = self.env_id.replace("/", "-")
-        return Path(self.run_dir or f"runs/{ALGO}-{env}-s{self.seed}")
+        name = f"{ALGO}-{env}-{self.variant_tag()}-s{self.seed}"
+        return Path(self.run_dir or f"runs/{name}")
 
 
 # The seed's per-game settings (its table in 4.1.1), and a fast CartPole

@@ -5,12 +5,20 @@ from __future__ import annotations
 import math
 import os
 
-from tqdm.auto import tqdm
+from tqdm.auto import tqdm as auto_tqdm
+from tqdm.std import tqdm as text_tqdm
 
 
 def progress_bar(total: int, initial: int = 0, desc: str = "", **kw):
-    """A tqdm bar over env steps; quiet when ``RLTEACH_QUIET=1``."""
+    """A tqdm bar over env steps; quiet when ``RLTEACH_QUIET=1``.
+
+    In a notebook the bar is a widget, except with
+    ``RLTEACH_TEXT_PROGRESS=1`` (set when the book executes chapters: a
+    saved widget shows only its initial state, text shows the last).
+    """
     disable = kw.pop("disable", os.environ.get("RLTEACH_QUIET") == "1")
+    text = os.environ.get("RLTEACH_TEXT_PROGRESS") == "1"
+    tqdm = text_tqdm if text else auto_tqdm
     return tqdm(
         total=total,
         initial=initial,
