@@ -48,6 +48,7 @@ import threading
 import time
 import traceback
 import types
+import warnings
 import zipfile
 from collections.abc import Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -147,10 +148,8 @@ def _library_use(fn: Any, name: str, references: Sequence[Any]) -> str:
         if any(obj is r for r in references):
             return True
         module = getattr(obj, "__module__", None) or ""
-        return (
-            getattr(obj, "__name__", None) == name
-            and (module == "rlteach" or module.startswith("rlteach."))
-            and obj is not fn
+        return getattr(obj, "__name__", None) == name and (
+            module == "rlteach" or module.startswith("rlteach.")
         )
 
     if offending(fn):
@@ -1032,44 +1031,45 @@ def _grade_in_process(
 
     env: dict[str, Any] = {"__name__": "__main__"}
     notes = []
-    k = 0
     old = os.environ.get(TIMEOUT_ENV)
     os.environ[TIMEOUT_ENV] = repr(float(timeout))
     try:
-        for c in nb.cells:
-            if c.get("cell_type") != "code":
-                continue
-            k += 1
-            src = c.get("source", "")
-            if "otter.Notebook(" in src or re.search(r"\bgrader\.", src):
-                continue
-            if src.lstrip().startswith(("%", "!")):
-                continue
-            head = f"code cell {k} (`{_first_line(src)}`)"
-            try:
-                with (
-                    time_limit(cell),
-                    contextlib.redirect_stdout(io.StringIO()),
-                ):
-                    exec(compile(src, f"<cell {k}>", "exec"), env)
-            except _TimeUp:
-                notes.append(
-                    f"{head} did not finish within {cell:g} s and was "
-                    "interrupted (an infinite loop?)"
-                )
-            except Exception as exc:
-                notes.append(f"{head} raised {type(exc).__name__}: {exc}")
-        files = []
-        with (
-            tempfile.TemporaryDirectory() as tmp,
-            zipfile.ZipFile(zip_path) as z,
-        ):
-            for member in sorted(z.namelist()):
-                if re.fullmatch(r"tests/[^/]+\.py", member):
-                    tf = ExceptionTestFile.from_file(z.extract(member, tmp))
-                    with contextlib.redirect_stdout(io.StringIO()):
-                        tf.run(env)
-                    files.append(tf)
+        with warnings.catch_warnings():
+            # the submission's own warnings (a log of 0, ...) are not ours
+            warnings.simplefilter("ignore")
+            code_cells = [c for c in nb.cells if c.get("cell_type") == "code"]
+            for k, c in enumerate(code_cells, 1):
+                src = c.get("source", "")
+                if "otter.Notebook(" in src or re.search(r"\bgrader\.", src):
+                    continue
+                if src.lstrip().startswith(("%", "!")):
+                    continue
+                head = f"code cell {k} (`{_first_line(src)}`)"
+                try:
+                    with (
+                        time_limit(cell),
+                        contextlib.redirect_stdout(io.StringIO()),
+                    ):
+                        exec(compile(src, f"<cell {k}>", "exec"), env)
+                except _TimeUp:
+                    notes.append(
+                        f"{head} did not finish within {cell:g} s and was "
+                        "interrupted (an infinite loop?)"
+                    )
+                except Exception as exc:
+                    notes.append(f"{head} raised {type(exc).__name__}: {exc}")
+            files = []
+            with (
+                tempfile.TemporaryDirectory() as tmp,
+                zipfile.ZipFile(zip_path) as z,
+            ):
+                for member in sorted(z.namelist()):
+                    if re.fullmatch(r"tests/[^/]+\.py", member):
+                        path = z.extract(member, tmp)
+                        tf = ExceptionTestFile.from_file(path)
+                        with contextlib.redirect_stdout(io.StringIO()):
+                            tf.run(env)
+                        files.append(tf)
         rows = _rows_from_results(GradingResults(files), infos)
     finally:
         if old is None:

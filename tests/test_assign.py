@@ -1,0 +1,580 @@
+"""The classroom assignments and their grader (rlteach.assign, otter-grader).
+
+The assignments are built once per session (a module fixture). Then the
+grader is proven on submissions whose grade is known in advance: every
+reference solution scores 100%, every unmodified student notebook scores
+0 without crashing the grader, each planted bug loses exactly the points
+of the tests that target it, and broken submissions (a cell that raises,
+an infinite loop, a dying kernel, a file that is not a notebook) get a
+clear report.
+
+Grading through ``otter run`` starts a Jupyter kernel per submission
+(about 5 s of CPU each), so the reference solutions, the student
+notebooks, three planted bugs and the broken submissions go through that
+path, two at a time; the full table of planted bugs is graded with the
+same tests and the same scoring in process (``engine="inprocess"``).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import zipfile
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import nbformat
+import numpy as np
+import pytest
+import torch
+
+from rlteach import assign
+from rlteach.errors import RLTeachError
+
+# otter's dependencies warn about their own traitlets usage
+pytestmark = pytest.mark.filterwarnings(
+    "ignore:Traits should be given as instances:DeprecationWarning"
+)
+
+# assignment -> total points
+POINTS = {
+    "c51": 8,
+    "double_q": 7,
+    "dueling": 7,
+    "noisy": 8,
+    "nstep": 7,
+    "prioritized": 13,
+    "soft_pi": 11,
+    "tanh_log_prob": 7,
+    "td_target": 6,
+    "temperature": 5,
+}
+
+# A plausible bug: (assignment, [(solution text, bug text)], the tests
+# that target it and must fail, question/test). Every other test passes.
+BUGS = {
+    "td_target-missing-not-done": (
+        "td_target",
+        [
+            (
+                "not_done = 1.0 - done.to(reward.dtype)\n    return reward "
+                "+ gamma * not_done * next_q.max(dim=1).values",
+                "return reward + gamma * next_q.max(dim=1).values",
+            )
+        ],
+        [
+            "td_target/terminal_drops_bootstrap",
+            "td_target/random_batches",
+            "td_target/bool_done_and_truncation",
+        ],
+    ),
+    "td_target-bool-subtraction": (
+        "td_target",
+        [("not_done = 1.0 - done.to(reward.dtype)", "not_done = 1 - done")],
+        ["td_target/bool_done_and_truncation"],
+    ),
+    "double_q-mask-instead-of-argmax": (
+        "double_q",
+        [
+            (
+                "value = next_q_target.gather(1, best).squeeze(1)",
+                "value = (next_q_target * (next_q_online == "
+                "next_q_online.max(dim=1, keepdim=True).values)).sum(1)",
+            )
+        ],
+        ["double_q_target/ties_in_online_argmax"],
+    ),
+    "double_q-max-of-target": (
+        "double_q",
+        [
+            (
+                "value = next_q_target.gather(1, best).squeeze(1)",
+                "value = next_q_target.max(dim=1).values",
+            )
+        ],
+        [
+            "double_q_target/hand_case",
+            "double_q_target/online_selects_target_evaluates",
+            "double_q_target/ties_in_online_argmax",
+            "double_q_target/random_batches",
+            "double_q_target/per_sample_discount",
+        ],
+    ),
+    "dueling-mean-over-last-dim": (
+        "dueling",
+        [("advantage.mean(dim=1,", "advantage.mean(dim=-1,")],
+        ["dueling_aggregate/distributional_streams"],
+    ),
+    "prioritized-normalised-by-batch-max": (
+        "prioritized",
+        [
+            (
+                "return (size * probs) ** -beta / (size * min_prob) ** -beta",
+                "w = (size * probs) ** -beta\n    return w / w.max()",
+            )
+        ],
+        [
+            "importance_weights/normalised_by_rarest_transition",
+            "importance_weights/random_batches",
+        ],
+    ),
+    "prioritized-no-zero-mass-guard": (
+        "prioritized",
+        [
+            (
+                "if u >= sums[left] and sums[left + 1] > 0:",
+                "if u >= sums[left]:",
+            )
+        ],
+        ["find_prefix_sum/zero_priority_leaves"],
+    ),
+    "prioritized-signed-errors": (
+        "prioritized",
+        [("np.abs(np.asarray(td_errors", "(np.asarray(td_errors")],
+        ["priorities/negative_errors"],
+    ),
+    "noisy-noise-in-eval-mode": (
+        "noisy",
+        [("    if not training:\n        return mean\n", "")],
+        [
+            "noisy_linear/eval_uses_mean_weights",
+            "noisy_linear/matches_library_layer",
+        ],
+    ),
+    "c51-upper-index-off-by-one": (
+        "c51",
+        [("l, u = b.floor(), b.ceil()", "l, u = b.floor(), b.floor() + 1")],
+        [
+            "categorical_projection/clip_at_v_max",
+            "categorical_projection/random_batches",
+        ],
+    ),
+    "c51-paper-weights-lose-mass-on-atoms": (
+        "c51",
+        [("next_probs * (1 + l - b)", "next_probs * (u - b)")],
+        [
+            "categorical_projection/target_on_an_atom",
+            "categorical_projection/clip_at_v_max",
+            "categorical_projection/clip_at_v_min",
+            "categorical_projection/random_batches",
+        ],
+    ),
+    "c51-missing-not-done": (
+        "c51",
+        [
+            (
+                "not_done = (1.0 - dones.to(next_probs.dtype)).unsqueeze(1)",
+                "not_done = 1.0",
+            )
+        ],
+        [
+            "categorical_projection/terminal_collapses_onto_reward",
+            "categorical_projection/random_batches",
+        ],
+    ),
+    "nstep-discount-off-by-one": (
+        "nstep",
+        [("discounts = gamma**n *", "discounts = gamma ** (n - 1) *")],
+        [
+            "nstep_return/hand_case",
+            "nstep_return/one_step_window",
+            "nstep_return/truncated_window",
+            "nstep_return/random_windows",
+        ],
+    ),
+    "nstep-drops-the-terminal-reward": (
+        "nstep",
+        [
+            (
+                "alive = (torch.cumsum(d, dim=1) - d) == 0",
+                "alive = torch.cumprod(1 - d, dim=1)",
+            )
+        ],
+        [
+            "nstep_return/termination_mid_window",
+            "nstep_return/termination_at_window_ends",
+            "nstep_return/one_step_window",
+            "nstep_return/random_windows",
+        ],
+    ),
+    "soft_pi-log-of-zero": (
+        "soft_pi",
+        [("np.log(safe)", "np.log(pi)")],
+        ["soft_bellman_backup/deterministic_policy"],
+    ),
+    "soft_pi-softmax-overflow": (
+        "soft_pi",
+        [
+            (
+                "e = np.exp((q - q.max(axis=1, keepdims=True)) / alpha)",
+                "e = np.exp(q / alpha)",
+            )
+        ],
+        ["soft_policy_improvement/no_overflow"],
+    ),
+    "tanh-naive-jacobian": (
+        "tanh_log_prob",
+        [
+            (
+                "log_det = 2.0 * (math.log(2.0) - u - F.softplus(-2.0 * u))",
+                "log_det = torch.log(1 - torch.tanh(u) ** 2)",
+            )
+        ],
+        [
+            "squashed_gaussian_log_prob/large_u_is_finite",
+            "squashed_gaussian_log_prob/gradients_are_finite",
+        ],
+    ),
+    "tanh-mean-over-dimensions": (
+        "tanh_log_prob",
+        [(".sum(dim=-1)", ".mean(dim=-1)")],
+        [
+            "squashed_gaussian_log_prob/sums_over_action_dimensions",
+            "squashed_gaussian_log_prob/gradients_are_finite",
+            "squashed_gaussian_log_prob/random_batches",
+        ],
+    ),
+    "temperature-wrong-sign": (
+        "temperature",
+        [("return -(alpha *", "return (alpha *")],
+        [
+            "temperature_loss/hand_case",
+            "temperature_loss/gradient_raises_alpha_when_entropy_is_low",
+            "temperature_loss/uses_alpha_not_log_alpha",
+            "temperature_loss/random_batches",
+        ],
+    ),
+    "temperature-log-pi-not-detached": (
+        "temperature",
+        [("(log_pi + target_entropy).detach()", "(log_pi + target_entropy)")],
+        ["temperature_loss/log_pi_is_detached"],
+    ),
+}
+
+# graded through otter run as well (a kernel each)
+KERNEL_BUGS = [
+    "c51-upper-index-off-by-one",
+    "td_target-missing-not-done",
+    "temperature-wrong-sign",
+]
+
+# seconds per call of a student function in a test, per notebook cell;
+# short for the broken submissions, so that the infinite loop ends soon
+TIMEOUT, CELL_TIMEOUT, LOOP_CELL_TIMEOUT = 3.0, 60.0, 20.0
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory) -> dict[str, assign.Built]:
+    out = tmp_path_factory.mktemp("assignments")
+    return {b.name: b for b in assign.build(out=out, progress=False)}
+
+
+def _grade_all(paths, built, engine="kernel"):
+    """Grade ``(assignment, path)`` pairs two at a time."""
+
+    def one(item):
+        name, path = item
+        return assign.grade(
+            path,
+            autograder=built[name].autograder,
+            timeout=TIMEOUT,
+            cell_timeout=CELL_TIMEOUT,
+            engine=engine,
+        )
+
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        return list(pool.map(one, paths))
+
+
+def _plant(built: assign.Built, replacements, path: Path) -> Path:
+    """The solution notebook with its solution cells edited."""
+    nb = nbformat.read(built.solution, as_version=4)
+    for old, new in replacements:
+        hits = 0
+        for cell in nb.cells:
+            if cell.cell_type == "code" and old in cell.source:
+                cell.source = cell.source.replace(old, new)
+                hits += 1
+        assert hits >= 1, f"{old!r} is not in {built.name}'s solution"
+    nbformat.write(nb, path)
+    return path
+
+
+def _expect_lost_exactly(report: assign.GradeReport, failing: list[str]):
+    assert report.status == "graded", report.notes
+    assert report.failed() == failing, assign.format_report(report)
+    lost = sum(r.points for r in report.rows if not r.passed)
+    targeted = sum(
+        r.points for r in report.rows if f"{r.question}/{r.test}" in failing
+    )
+    assert lost == targeted > 0
+    assert report.total == report.possible - targeted
+
+
+# ----------------------------------------------------------------- build
+
+
+def test_build_writes_student_notebooks_and_autograders(built):
+    assert sorted(built) == sorted(POINTS)
+    for name, b in built.items():
+        assert b.points == POINTS[name], name
+        master = assign.masters()[name].read_text(encoding="utf-8")
+        solution_lines = [
+            line.strip()
+            for cell in master.split("# BEGIN SOLUTION\n    ")[1:]
+            for line in cell.split("# END SOLUTION")[0].splitlines()
+            if line.strip()
+        ]
+        assert solution_lines, name
+        student = nbformat.read(b.student, as_version=4)
+        code = "\n".join(c.source for c in student.cells)
+        for line in solution_lines:
+            assert line not in code, f"{name}: the student sees {line!r}"
+        # the student's copy holds the public tests only; the zip all
+        public = student.metadata["otter"]["tests"]
+        with zipfile.ZipFile(b.autograder) as z:
+            tests = [
+                z.read(m).decode()
+                for m in z.namelist()
+                if m.startswith("tests/")
+            ]
+        assert "hidden=True" in "".join(tests)
+        for info in assign._tests_in_zip(b.autograder):
+            shown = f"def test_{info.test}(" in public.get(info.question, "")
+            assert shown != info.hidden, (name, info)
+    manifest = json.loads(
+        (
+            next(iter(built.values())).folder.parent / "manifest.json"
+        ).read_text()
+    )
+    assert {k: v["points"] for k, v in manifest.items()} == POINTS
+
+
+def test_build_rejects_a_broken_master_and_keeps_the_last_build(
+    built, tmp_path
+):
+    good = assign.masters()["dueling"].read_text(encoding="utf-8")
+    folder = tmp_path / "masters"
+    folder.mkdir()
+    (folder / "dueling.md").write_text(good, encoding="utf-8")
+    out = tmp_path / "dist"
+    first = assign.build(["dueling"], out, folder=folder, progress=False)
+    broken = good.replace("def test_single_action(", "def test_single((")
+    (folder / "dueling.md").write_text(broken, encoding="utf-8")
+    with pytest.raises(RLTeachError, match="otter assign failed"):
+        assign.build(["dueling"], out, folder=folder, progress=False)
+    assert first[0].autograder.is_file() and first[0].student.is_file()
+    assert sorted(p.name for p in out.iterdir()) == [
+        "dueling",
+        "manifest.json",
+    ]
+    (folder / "other.md").write_text(good, encoding="utf-8")
+    with pytest.raises(RLTeachError, match="name: other"):
+        assign.masters(folder)
+    with pytest.raises(RLTeachError, match="unknown assignment"):
+        assign.build(["nope"], out, folder=tmp_path, progress=False)
+
+
+# ------------------------------------------- known grades through otter run
+
+
+def test_reference_solutions_score_full_marks(built):
+    reports = _grade_all([(n, b.solution) for n, b in built.items()], built)
+    for report in reports:
+        assert report.status == "graded", assign.format_report(report)
+        assert report.total == report.possible == POINTS[report.assignment]
+        assert report.notes == [], report.notes
+
+
+def test_unmodified_student_notebooks_score_zero(built):
+    reports = _grade_all([(n, b.student) for n, b in built.items()], built)
+    for report in reports:
+        assert report.status == "graded", assign.format_report(report)
+        assert report.possible == POINTS[report.assignment]
+        assert report.total == 0, assign.format_report(report)
+        # the stub returns None, and every test says so
+        for row in report.rows:
+            assert "None" in row.message, (report.assignment, row)
+
+
+def test_planted_bugs_through_otter_run(built, tmp_path):
+    paths = []
+    for label in KERNEL_BUGS:
+        name, replacements, _ = BUGS[label]
+        target = tmp_path / label / f"{name}.ipynb"
+        target.parent.mkdir()
+        paths.append((name, _plant(built[name], replacements, target)))
+    reports = _grade_all(paths, built)
+    for label, report in zip(KERNEL_BUGS, reports, strict=True):
+        _expect_lost_exactly(report, BUGS[label][2])
+
+
+@pytest.mark.parametrize("label", sorted(BUGS))
+def test_planted_bug_loses_exactly_its_tests(built, tmp_path, label):
+    name, replacements, failing = BUGS[label]
+    path = _plant(built[name], replacements, tmp_path / f"{name}.ipynb")
+    report = assign.grade(
+        path,
+        autograder=built[name].autograder,
+        timeout=TIMEOUT,
+        engine="inprocess",
+    )
+    _expect_lost_exactly(report, failing)
+
+
+# ---------------------------------------------------- broken submissions
+
+
+def test_broken_submissions_get_a_clear_report(built, tmp_path, capsys):
+    b = built["td_target"]
+    body = "not_done = 1.0 - done.to(reward.dtype)"
+    cases = {
+        # the function raises when called
+        "raises.ipynb": [(body, "raise ValueError('not written yet')")],
+        # an infinite loop, also hit by the notebook's own "try it" cell
+        "loops.ipynb": [(body, "while True:\n        pass")],
+        # the kernel dies half-way through the notebook
+        "dies.ipynb": [("import torch", "import os\nos._exit(3)")],
+    }
+    paths = [str(_plant(b, r, tmp_path / n)) for n, r in cases.items()]
+    (tmp_path / "junk.ipynb").write_text("this is not json")
+    paths.append(str(tmp_path / "junk.ipynb"))
+    grades = tmp_path / "grades.csv"
+    status = assign.main(
+        ["grade", *paths, "--autograder", str(b.autograder), "--jobs", "2"]
+        + ["--timeout", str(TIMEOUT), "--cell-timeout", str(LOOP_CELL_TIMEOUT)]
+        + ["--csv", str(grades)]
+    )
+    out = capsys.readouterr().out
+    assert status == 2  # one file could not be graded at all
+    assert "junk.ipynb: not graded: " in out
+    assert "is not a readable Jupyter notebook" in out
+    rows = {
+        Path(r["submission"]).name: r for r in csv.DictReader(open(grades))
+    }
+    assert sorted(rows) == ["dies.ipynb", "loops.ipynb", "raises.ipynb"]
+    for row in rows.values():
+        assert row["total"] == "0" and row["possible"] == "6"
+    assert rows["raises.ipynb"]["status"] == "graded"
+    assert "raised ValueError (line 4: `raise ValueError(" in out
+    assert rows["loops.ipynb"]["status"] == "graded"
+    assert f"did not return within {TIMEOUT:g} s (an infinite loop?)" in out
+    assert (
+        f"did not finish within {LOOP_CELL_TIMEOUT:g} s and was interrupted"
+        in out
+    )
+    assert rows["dies.ipynb"]["status"] == "error"
+    assert "the kernel died while running the submission" in out
+
+
+def test_files_that_are_not_submissions(built, tmp_path):
+    b = built["td_target"]
+    cases = {
+        "notes.txt": ("hello", "not a notebook"),
+        "empty.ipynb": ("", "not a readable Jupyter notebook"),
+        "list.ipynb": ("[1, 2]", "not a readable Jupyter notebook"),
+        "binary.ipynb": (b"\x89PNG\r\n\x1a\n", "not a readable Jupyter"),
+    }
+    for file_name, (content, message) in cases.items():
+        path = tmp_path / file_name
+        if isinstance(content, bytes):
+            path.write_bytes(content)
+        else:
+            path.write_text(content)
+        with pytest.raises(RLTeachError, match=message):
+            assign.grade(path, autograder=b.autograder)
+    with pytest.raises(RLTeachError, match="no such submission"):
+        assign.grade(tmp_path / "missing.ipynb", autograder=b.autograder)
+    # a notebook from another assignment, or from no assignment
+    with pytest.raises(RLTeachError, match="made from assignment 'c51'"):
+        assign.grade(built["c51"].student, assignment="td_target")
+    plain = tmp_path / "plain.ipynb"
+    nbformat.write(nbformat.v4.new_notebook(), plain)
+    with pytest.raises(RLTeachError, match="pass --assignment"):
+        assign.grade(plain)
+    with pytest.raises(RLTeachError, match="no autograder zip"):
+        assign.grade(b.student, autograder=tmp_path / "none.zip")
+    with pytest.raises(RLTeachError, match="positive number"):
+        assign.grade(b.student, timeout=0)
+
+
+def test_cli_reports_user_errors_with_status_2(tmp_path, capsys):
+    from rlteach import cli
+
+    (tmp_path / "a.txt").write_text("x")
+    assert cli.main(["assign", "grade", str(tmp_path / "a.txt")]) == 2
+    assert "is not a notebook" in capsys.readouterr().err
+    assert cli.main(["assign", "build", "no_such_assignment"]) == 2
+    assert "unknown assignment" in capsys.readouterr().err
+    assert assign.main(["list"]) == 0
+    out = capsys.readouterr().out
+    for name, points in POINTS.items():
+        assert f"{name:<16} {points:>5g} points" in out
+
+
+# ------------------------------------------------ helpers used by the tests
+
+
+def test_call_reports_missing_raising_looping_and_library_use():
+    from rlteach.targets import td_target
+
+    with pytest.raises(AssertionError, match="`f` is not defined"):
+        assign.call("f", None, case="c")
+
+    def raises(x):
+        return x / 0
+
+    with pytest.raises(AssertionError, match="c: `f` raised ZeroDivision"):
+        assign.call("f", raises, 1, case="c")
+
+    def loops():
+        while True:
+            pass
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv(assign.TIMEOUT_ENV, "0.2")
+        with pytest.raises(AssertionError, match="within 0.2 s"):
+            assign.call("f", loops, case="c")
+
+    def uses_library(reward, done, next_q, gamma):
+        return td_target(reward, done, next_q, gamma)
+
+    def imports_library(reward, done, next_q, gamma):
+        from rlteach import targets
+
+        return targets.td_target(reward, done, next_q, gamma)
+
+    def own(reward, done, next_q, gamma):
+        return reward + gamma * (1 - done) * next_q.max(dim=1).values
+
+    args = (torch.zeros(1), torch.zeros(1), torch.zeros(1, 2), 0.9)
+    for fn in (td_target, uses_library, imports_library):
+        with pytest.raises(AssertionError, match="uses the library's own"):
+            assign.call("td_target", fn, *args, case="c")
+    assert assign.call("td_target", own, *args, case="c").shape == (1,)
+
+    # inputs are copied: an in-place edit does not reach the caller
+    x = torch.ones(3)
+    assign.call("f", lambda t: t.add_(1), x, case="c")
+    assert torch.equal(x, torch.ones(3))
+
+
+def test_expect_close_says_what_differs():
+    want = torch.tensor([1.0, 2.0, 3.0])
+    assign.expect_close(want.clone(), want, "c")
+    cases = [
+        (None, "is None; return a value"),
+        (np.array([1.0, 2.0, 3.0]), "should be a torch.Tensor"),
+        (torch.ones(3, 1), r"has shape \(3, 1\), expected \(3,\)"),
+        (torch.tensor([1.0, float("nan"), 3.0]), "has nan at index 1"),
+        (
+            torch.tensor([1.0, 2.5, 3.0]),
+            r"wrong at index 1: expected 2, got 2.5 .*"
+            r"expected \[1\. 2\. 3\.\]",
+        ),
+    ]
+    for got, message in cases:
+        with pytest.raises(AssertionError, match=message):
+            assign.expect_close(got, want, "c")
+    with pytest.raises(AssertionError, match="c: the result has shape"):
+        assign.expect_shape(torch.zeros(2), (3,), "c")
