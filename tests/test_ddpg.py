@@ -256,3 +256,18 @@ def test_sac_checkpoint_is_not_a_ddpg_one(tmp_path):
     record = sac_module.train(cfg)
     with pytest.raises(RLTeachError, match="not ddpg or td3"):
         ddpg.load(record.run_dir)
+
+
+def test_cli_trains_td3(tmp_path, capsys):
+    from rlteach.cli import main
+
+    run_dir = tmp_path / "cli"
+    args = (
+        "train td3 --preset pendulum --total-steps 120 --learning-starts 60"
+        " --batch-size 8 --hidden 16 16 --max-episode-steps 40"
+        " --eval-episodes 1 --no-progress --threads 1 --run-dir"
+    ).split()
+    assert main([*args, str(run_dir)]) == 0
+    assert "run folder" in capsys.readouterr().out
+    agent = load_agent(run_dir)
+    assert agent.cfg.algo == "td3" and agent.cfg.hidden == (16, 16)
