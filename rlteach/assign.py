@@ -400,23 +400,26 @@ def assignments_dir() -> Path:
     return book_dir() / "assignments"
 
 
+_CONFIG_CELL = re.compile(r"^```\{raw-cell\}\s*\n# ASSIGNMENT CONFIG", re.M)
 _CONFIG_NAME = re.compile(r"^name:\s*['\"]?([A-Za-z0-9_\-]+)", re.M)
 
 
 def masters(folder: str | os.PathLike | None = None) -> dict[str, Path]:
     """``name -> path`` of every master notebook, in name order.
 
-    A master is a ``.md`` file with a jupytext header whose first cell is
-    otter's ``# ASSIGNMENT CONFIG`` with ``name:`` equal to the file stem.
+    A master is a ``.md`` file (not ``README.md``) with a raw cell
+    holding otter's ``# ASSIGNMENT CONFIG``, whose ``name:`` equals the
+    file stem.
     """
     folder = Path(folder) if folder is not None else assignments_dir()
     require(folder.is_dir(), f"no assignments folder at {folder}")
     found = {}
     for path in sorted(folder.glob("*.md")):
         text = path.read_text(encoding="utf-8")
-        if "# ASSIGNMENT CONFIG" not in text:
+        config = _CONFIG_CELL.search(text)
+        if path.name == "README.md" or config is None:
             continue
-        m = _CONFIG_NAME.search(text.split("# ASSIGNMENT CONFIG", 1)[1])
+        m = _CONFIG_NAME.search(text[config.end() :])
         require(
             m is not None and m.group(1) == path.stem,
             f"{path}: the ASSIGNMENT CONFIG must say `name: {path.stem}` "
@@ -930,6 +933,20 @@ def _worker(
     return 0
 
 
+def _copy_for_grading(submission: Path, dest: Path) -> None:
+    """Copy the submission, set to run on this Python's ``python3``
+    kernel whatever kernel the student used."""
+    import nbformat
+
+    nb = nbformat.read(str(submission), as_version=4)
+    nb.metadata["kernelspec"] = {
+        "name": "python3",
+        "display_name": "Python 3",
+        "language": "python",
+    }
+    nbformat.write(nb, str(dest))
+
+
 def _kill_group(proc: subprocess.Popen) -> None:
     with contextlib.suppress(ProcessLookupError, PermissionError):
         os.killpg(proc.pid, signal.SIGKILL)
@@ -956,7 +973,7 @@ def _grade_kernel(
         # student called the file
         (Path(tmp) / "submission").mkdir()
         copy = Path(tmp) / "submission" / f"{name}.ipynb"
-        shutil.copyfile(submission, copy)
+        _copy_for_grading(submission, copy)
         cmd = [
             sys.executable,
             "-m",
@@ -1370,23 +1387,29 @@ def _cmd_grade(args) -> int:
             return job
         return _run(job, args.timeout, args.cell_timeout, "kernel")
 
-    with ThreadPoolExecutor(max_workers=args.jobs) as pool:
-        outcomes = list(pool.map(one, prepared))
     reports = []
     errors = 0
-    for sub, outcome in zip(args.submissions, outcomes, strict=True):
-        if isinstance(outcome, str):
-            errors += 1
-            print(f"{sub}: not graded: {outcome}")
-            continue
-        reports.append(outcome)
-        if args.quiet:
-            print(
-                f"{outcome.submission}: {outcome.total:g} / "
-                f"{outcome.possible:g} ({outcome.status})"
-            )
-        else:
-            print(format_report(outcome))
+    n = len(prepared)
+    with ThreadPoolExecutor(max_workers=args.jobs) as pool:
+        # map yields in submission order as the gradings finish
+        outcomes = pool.map(one, prepared)
+        for i, (sub, outcome) in enumerate(
+            zip(args.submissions, outcomes, strict=True), 1
+        ):
+            prefix = f"[{i}/{n}] " if n > 1 else ""
+            if isinstance(outcome, str):
+                errors += 1
+                print(f"{prefix}{sub}: not graded: {outcome}", flush=True)
+                continue
+            reports.append(outcome)
+            if args.quiet:
+                print(
+                    f"{prefix}{outcome.submission}: {outcome.total:g} / "
+                    f"{outcome.possible:g} ({outcome.status})",
+                    flush=True,
+                )
+            else:
+                print(prefix + format_report(outcome), flush=True)
     if args.csv:
         _write_csv(Path(args.csv), reports)
         print(f"wrote {args.csv}")

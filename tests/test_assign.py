@@ -6,7 +6,7 @@ reference solution scores 100%, every unmodified student notebook scores
 0 without crashing the grader, each planted bug loses exactly the points
 of the tests that target it, and broken submissions (a cell that raises,
 an infinite loop, a dying kernel, a file that is not a notebook) get a
-clear report.
+clear report, and a notebook saved from another kernel is still graded.
 
 Grading through ``otter run`` starts a Jupyter kernel per submission
 (about 5 s of CPU each), so the reference solutions, the student
@@ -437,6 +437,15 @@ def test_broken_submissions_get_a_clear_report(built, tmp_path, capsys):
         "dies.ipynb": [("import torch", "import os\nos._exit(3)")],
     }
     paths = [str(_plant(b, r, tmp_path / n)) for n, r in cases.items()]
+    # a correct notebook saved from a kernel this machine does not have
+    other = nbformat.read(b.solution, as_version=4)
+    other.metadata["kernelspec"] = {
+        "name": "conda-env-course-py",
+        "display_name": "Course",
+        "language": "python",
+    }
+    nbformat.write(other, tmp_path / "other_kernel.ipynb")
+    paths.append(str(tmp_path / "other_kernel.ipynb"))
     (tmp_path / "junk.ipynb").write_text("this is not json")
     paths.append(str(tmp_path / "junk.ipynb"))
     grades = tmp_path / "grades.csv"
@@ -452,7 +461,13 @@ def test_broken_submissions_get_a_clear_report(built, tmp_path, capsys):
     rows = {
         Path(r["submission"]).name: r for r in csv.DictReader(open(grades))
     }
-    assert sorted(rows) == ["dies.ipynb", "loops.ipynb", "raises.ipynb"]
+    assert sorted(rows) == [
+        "dies.ipynb",
+        "loops.ipynb",
+        "other_kernel.ipynb",
+        "raises.ipynb",
+    ]
+    assert rows.pop("other_kernel.ipynb")["total"] == "6"
     for row in rows.values():
         assert row["total"] == "0" and row["possible"] == "6"
     assert rows["raises.ipynb"]["status"] == "graded"
