@@ -49,6 +49,8 @@ from rlteach.training.run import (
     RunDir,
     RunRecord,
     config_to_dict,
+    episode_seed,
+    tensorboard_writer,
     truncate_log,
 )
 
@@ -552,28 +554,6 @@ def make_replay(cfg: DQNConfig, obs_space, atari: bool):
     )
 
 
-def episode_seed(seed: int, episode: int) -> int:
-    """The reset seed of training episode ``episode``.
-
-    Seeding every reset (not just the first) makes a resumed run replay
-    the exact episodes an uninterrupted run would see.
-    """
-    return (seed * 1_000_003 + episode) % (2**31)
-
-
-def _tensorboard(run: RunDir, enabled: bool):
-    if not enabled:
-        return None
-    try:
-        from torch.utils.tensorboard import SummaryWriter
-    except ImportError:
-        raise RLTeachError(
-            "tensorboard=True needs the tensorboard package: "
-            "pip install 'rlteach[tensorboard]'"
-        ) from None
-    return SummaryWriter(str(run.path / "tb"))
-
-
 def train(
     cfg: DQNConfig, resume: bool = False, stop_at: int | None = None
 ) -> RunRecord:
@@ -629,7 +609,7 @@ def train(
     else:
         run.create(config_to_dict(cfg))
     log = CSVLogger(run.log_path, LOG_FIELDS, append=resume)
-    tb = _tensorboard(run, cfg.tensorboard)
+    tb = tensorboard_writer(run, cfg.tensorboard)
 
     def save(final: bool = False) -> None:
         payload = {

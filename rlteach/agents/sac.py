@@ -45,7 +45,6 @@ import numpy as np
 import torch
 
 from rlteach import losses, targets
-from rlteach.agents.dqn import episode_seed
 from rlteach.envs.make import check_box, make_env
 from rlteach.errors import RLTeachError, require
 from rlteach.nets.critics import TwinQ
@@ -67,6 +66,8 @@ from rlteach.training.run import (
     RunDir,
     RunRecord,
     config_to_dict,
+    episode_seed,
+    tensorboard_writer,
     truncate_log,
 )
 
@@ -628,19 +629,6 @@ def make_replay(cfg: Any, obs_dim: int, act_dim: int) -> UniformReplay:
     )
 
 
-def _tensorboard(run: RunDir, enabled: bool):
-    if not enabled:
-        return None
-    try:
-        from torch.utils.tensorboard import SummaryWriter
-    except ImportError:
-        raise RLTeachError(
-            "tensorboard=True needs the tensorboard package: "
-            "pip install 'rlteach[tensorboard]'"
-        ) from None
-    return SummaryWriter(str(run.path / "tb"))
-
-
 def train(
     cfg: SACConfig, resume: bool = False, stop_at: int | None = None
 ) -> RunRecord:
@@ -722,7 +710,7 @@ def train_loop(
     log = CSVLogger(
         run.log_path, BASE_LOG_FIELDS + agent.metric_names, append=resume
     )
-    tb = _tensorboard(run, cfg.tensorboard)
+    tb = tensorboard_writer(run, cfg.tensorboard)
 
     def save(final: bool = False) -> None:
         payload = {

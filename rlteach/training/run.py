@@ -22,6 +22,8 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+from rlteach.errors import RLTeachError
+
 
 def write_atomic(path: Path, data: bytes) -> None:
     """Write ``data`` to ``path`` through a temporary file and a rename.
@@ -151,3 +153,26 @@ class RunRecord:
     @property
     def best_eval(self) -> float:
         return max(self.eval_means) if self.eval_means else float("nan")
+
+
+def episode_seed(seed: int, episode: int) -> int:
+    """The reset seed of training episode ``episode``.
+
+    Seeding every reset (not just the first) makes a resumed run replay
+    the exact episodes an uninterrupted run would see.
+    """
+    return (seed * 1_000_003 + episode) % (2**31)
+
+
+def tensorboard_writer(run: RunDir, enabled: bool):
+    """A TensorBoard ``SummaryWriter`` under ``run/tb``, or None."""
+    if not enabled:
+        return None
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:
+        raise RLTeachError(
+            "tensorboard=True needs the tensorboard package: "
+            "pip install 'rlteach[tensorboard]'"
+        ) from None
+    return SummaryWriter(str(run.path / "tb"))
