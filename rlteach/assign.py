@@ -442,16 +442,14 @@ def _select(names: Sequence[str] | None, folder=None) -> dict[str, Path]:
     return {n: available[n] for n in names}
 
 
-def _otter():
+def _otter() -> None:
+    """RLTeachError unless otter-grader is installed."""
     try:
         import otter  # noqa: F401
     except ModuleNotFoundError:
         raise RLTeachError(
             f"otter-grader is missing: {_INSTALL_HINT}"
         ) from None
-    import otter
-
-    return otter
 
 
 # --------------------------------------------------------------------------
@@ -655,6 +653,7 @@ class TestRow:
     points: float
     earned: float
     message: str = ""
+    about: str = ""  # what the test checks (its docstring)
 
     @property
     def passed(self) -> bool:
@@ -762,7 +761,7 @@ def _resolve_autograder(
 
 def _placeholder_rows(infos: list[_TestInfo], message: str) -> list[TestRow]:
     return [
-        TestRow(i.question, i.test, i.hidden, i.points, 0.0, message)
+        TestRow(i.question, i.test, i.hidden, i.points, 0.0, message, i.doc)
         for i in infos
     ]
 
@@ -801,6 +800,7 @@ def _rows_from_results(results, infos: list[_TestInfo]) -> list[TestRow]:
                     info.points,
                     info.points if passed else 0.0,
                     "" if passed else _failure_text(tcr.message),
+                    info.doc,
                 )
             )
     return rows
@@ -874,9 +874,6 @@ def _worker(
     import otter.run
 
     infos = _tests_in_zip(Path(autograder))
-    per_question: dict[str, int] = {}
-    for info in infos:
-        per_question[info.question] = per_question.get(info.question, 0) + 1
     check_limit = timeout * (len(infos) + 2) + 60.0
 
     def cell_limit(c) -> int:
@@ -947,11 +944,51 @@ def _copy_for_grading(submission: Path, dest: Path) -> None:
     nbformat.write(nb, str(dest))
 
 
-def _kill_group(proc: subprocess.Popen) -> None:
+def _descendants(pid: int) -> list[int]:
+    """Process ids below ``pid`` (Linux ``/proc``; elsewhere none)."""
+    children: dict[int, list[int]] = {}
+    with contextlib.suppress(OSError):
+        for entry in os.listdir("/proc"):
+            if not entry.isdigit():
+                continue
+            try:
+                with open(f"/proc/{entry}/stat", encoding="utf-8") as f:
+                    ppid = int(f.read().rsplit(")", 1)[1].split()[1])
+            except (OSError, ValueError, IndexError):
+                continue
+            children.setdefault(ppid, []).append(int(entry))
+    found, stack = [], [pid]
+    while stack:
+        for child in children.get(stack.pop(), []):
+            found.append(child)
+            stack.append(child)
+    return found
+
+
+def _kill_tree(proc: subprocess.Popen) -> None:
+    """Kill the grading process, its group and everything it started.
+
+    The kernel runs in a session of its own (jupyter_client starts it
+    so), hence the walk over descendants.
+    """
+    below = _descendants(proc.pid)
     with contextlib.suppress(ProcessLookupError, PermissionError):
         os.killpg(proc.pid, signal.SIGKILL)
+    for pid in below:
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            if os.getpgid(pid) == pid:  # a group leader, e.g. the kernel
+                os.killpg(pid, signal.SIGKILL)
+            else:
+                os.kill(pid, signal.SIGKILL)
     with contextlib.suppress(Exception):
         proc.wait(timeout=10)
+
+
+def _hard_limit(
+    timeout: float, cell_timeout: float, n_cells: int, n_tests: int
+) -> float:
+    """Seconds after which a grading is stopped whatever it is doing."""
+    return cell_timeout * (n_cells + 2) + timeout * (2 * n_tests + 4) + 180
 
 
 def _grade_kernel(
@@ -963,9 +1000,7 @@ def _grade_kernel(
     cell_timeout: float,
     n_cells: int,
 ) -> tuple[list[TestRow], list[str], str]:
-    hard_limit = (
-        cell_timeout * (n_cells + 2) + timeout * (2 * len(infos) + 4) + 180
-    )
+    hard_limit = _hard_limit(timeout, cell_timeout, n_cells, len(infos))
     with tempfile.TemporaryDirectory(prefix="rlteach-grade-") as tmp:
         out = Path(tmp) / "result.json"
         log_path = Path(tmp) / "worker.log"
@@ -998,7 +1033,7 @@ def _grade_kernel(
             try:
                 proc.wait(timeout=hard_limit)
             except subprocess.TimeoutExpired:
-                _kill_group(proc)
+                _kill_tree(proc)
                 msg = f"not run: grading stopped after {hard_limit:.0f} s"
                 return (
                     _placeholder_rows(infos, msg),
@@ -1227,7 +1262,10 @@ def format_report(report: GradeReport, failures: bool = True) -> str:
     bad = [r for r in report.rows if r.message]
     if failures and bad:
         lines.append("  failures:")
-        lines += [f"    {r.question}/{r.test}: {r.message}" for r in bad]
+        for r in bad:
+            about = f" ({r.about})" if r.about else ""
+            lines.append(f"    {r.question}/{r.test}{about}")
+            lines.append(f"      {r.message}")
     if report.notes:
         lines.append("  notes:")
         lines += [f"    {n}" for n in report.notes]

@@ -19,6 +19,9 @@ from __future__ import annotations
 
 import csv
 import json
+import os
+import threading
+import time
 import zipfile
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -480,6 +483,56 @@ def test_broken_submissions_get_a_clear_report(built, tmp_path, capsys):
     )
     assert rows["dies.ipynb"]["status"] == "error"
     assert "the kernel died while running the submission" in out
+
+
+def test_a_hanging_grading_is_stopped_and_its_kernel_killed(
+    built, tmp_path, monkeypatch
+):
+    b = built["td_target"]
+    path = _plant(
+        b,
+        [
+            (
+                "not_done = 1.0 - done.to(reward.dtype)",
+                "while True:\n        pass",
+            )
+        ],
+        tmp_path / "hangs.ipynb",
+    )
+    # the cell limits (60 s) are longer than the whole grading may take
+    monkeypatch.setattr(assign, "_hard_limit", lambda *args: 15.0)
+    seen: set[int] = set()
+    done = threading.Event()
+
+    def watch():  # every process the grading starts, kernel included
+        while not done.is_set():
+            seen.update(assign._descendants(os.getpid()))
+            time.sleep(0.2)
+
+    watcher = threading.Thread(target=watch)
+    watcher.start()
+    try:
+        report = assign.grade(
+            path, autograder=b.autograder, timeout=60, cell_timeout=60
+        )
+    finally:
+        done.set()
+        watcher.join()
+    assert report.status == "timeout"
+    assert report.total == 0 and report.possible == 6
+    assert "was stopped" in report.notes[0]
+    assert all("grading stopped after 15 s" in r.message for r in report.rows)
+    assert len(seen) >= 2  # the grading process and its kernel
+    time.sleep(1.0)
+    alive = []
+    for pid in seen:
+        try:
+            with open(f"/proc/{pid}/stat") as f:
+                if f.read().rsplit(")", 1)[1].split()[0] != "Z":
+                    alive.append(pid)
+        except OSError:
+            pass  # gone
+    assert alive == []
 
 
 def test_files_that_are_not_submissions(built, tmp_path):
