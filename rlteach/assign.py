@@ -1317,7 +1317,11 @@ def _parser() -> argparse.ArgumentParser:
         description="Run otter assign on each master in book/assignments.",
     )
     b.add_argument("names", nargs="*", metavar="NAME", help="default: all")
-    b.add_argument("--out", default=str(DEFAULT_DIST), help="dist folder")
+    b.add_argument(
+        "--out",
+        default=str(DEFAULT_DIST),
+        help="dist folder (default %(default)s)",
+    )
     b.add_argument(
         "--check",
         action="store_true",
@@ -1330,20 +1334,33 @@ def _parser() -> argparse.ArgumentParser:
         description="Grade with otter run in a fresh kernel, no Docker.",
     )
     g.add_argument("submissions", nargs="+", metavar="SUBMISSION.ipynb")
-    g.add_argument("--assignment", default=None, help="default: metadata")
-    g.add_argument("--autograder", default=None, help="autograder zip")
-    g.add_argument("--dist", default=str(DEFAULT_DIST), help="dist folder")
+    g.add_argument(
+        "--assignment",
+        default=None,
+        help="assignment name (default: from the notebook's metadata)",
+    )
+    g.add_argument(
+        "--autograder",
+        default=None,
+        help="autograder zip (default: the one in --dist)",
+    )
+    g.add_argument(
+        "--dist",
+        default=str(DEFAULT_DIST),
+        help="where build wrote the assignments (default %(default)s)",
+    )
     g.add_argument(
         "--timeout",
         type=float,
         default=DEFAULT_TIMEOUT,
-        help="seconds per call of the student's function in a test",
+        help="seconds per call of the student's function in a test "
+        "(default %(default)s)",
     )
     g.add_argument(
         "--cell-timeout",
         type=float,
         default=DEFAULT_CELL_TIMEOUT,
-        help="seconds per code cell of the submission",
+        help="seconds per code cell of the submission (default %(default)s)",
     )
     g.add_argument("--jobs", type=int, default=1, help="parallel gradings")
     g.add_argument("--csv", default=None, help="write a grade sheet")
