@@ -9,14 +9,14 @@ and tests, public and hidden, each worth some points. This module
 - builds the masters with ``otter assign`` into a dist folder: for each
   assignment a student notebook (solution removed, hidden tests left out)
   and an autograder zip (every test);
-- grades one submission locally with ``otter run``: no Docker, no
+- grades submissions locally with ``otter run``: no Docker, no
   database, a time limit on every cell and every test, and a per-test
   score table;
 - provides the helpers the tests call inside the grading kernel
   (:func:`call`, :func:`expect_close`, :func:`expect_shape`,
-  :func:`expect`), which turn a wrong
-  answer, an exception or an infinite loop into a message that says which
-  case failed and what was expected.
+  :func:`expect`), which turn a wrong answer, an exception or an
+  infinite loop into a message that says which case failed and what was
+  expected.
 
 Command line::
 
@@ -727,7 +727,9 @@ def _resolve_autograder(
     meta_name = nb.get("metadata", {}).get("otter", {}).get("assignment_name")
     name = assignment or meta_name
     if name is None:
-        choices = ", ".join(masters()) if assignments_dir().is_dir() else ""
+        choices = ""
+        with contextlib.suppress(RLTeachError):
+            choices = ", ".join(masters())
         raise RLTeachError(
             f"cannot tell which assignment {path.name} is for (its "
             "metadata has no otter assignment name); pass --assignment "
