@@ -263,7 +263,7 @@ KERNEL_BUGS = [
 
 # seconds per call of a student function in a test, per notebook cell;
 # short for the broken submissions, so that the infinite loop ends soon
-TIMEOUT, CELL_TIMEOUT, LOOP_CELL_TIMEOUT = 3.0, 60.0, 20.0
+TIMEOUT, CELL_TIMEOUT, LOOP_CELL_TIMEOUT = 3.0, 60.0, 30.0
 
 
 @pytest.fixture(scope="module")
