@@ -290,6 +290,10 @@ ENV_PRESETS: dict[str, dict] = {
         eval_every=2_500,
         eval_episodes=5,
         loss="mse",
+        # CartPole's discounted returns lie in [0, 1/(1 - gamma)) = [0, 100)
+        # (+1 per step); the Atari support [-10, 10] would clip them.
+        v_min=0.0,
+        v_max=100.0,
         # Small MLPs run faster on one thread than on several.
         threads=1,
     ),
@@ -550,7 +554,8 @@ def make_replay(cfg: DQNConfig, obs_space, atari: bool):
         omega=cfg.per_omega,
         beta_start=cfg.per_beta_start,
         beta_end=cfg.per_beta_end,
-        beta_steps=max(cfg.total_steps - cfg.learning_starts, 1),
+        # beta(step) is read at the global env step: anneal over the run.
+        beta_steps=cfg.total_steps,
     )
 
 
