@@ -525,6 +525,30 @@ class DQNAgent:
         self.gradient_steps = int(state["gradient_steps"])
 
 
+class UpdateMetrics:
+    """Mean loss and Q since the last log row, summed as tensors so the
+    training loop never waits on ``.item()``; read once per row."""
+
+    def __init__(self) -> None:
+        self.loss, self.q, self.n = torch.zeros(()), torch.zeros(()), 0
+
+    def add(self, loss: torch.Tensor, q_mean: torch.Tensor) -> None:
+        self.loss += loss
+        self.q += q_mean
+        self.n += 1
+
+    def pop(self) -> dict[str, float]:
+        """The means (empty when no update happened), then reset."""
+        out = {}
+        if self.n:
+            out = {
+                "loss": float(self.loss) / self.n,
+                "q_mean": float(self.q) / self.n,
+            }
+        self.__init__()
+        return out
+
+
 def make_replay(cfg: DQNConfig, obs_space, atari: bool):
     """Uniform or prioritized replay over vector or one-frame storage."""
     if atari:
@@ -642,7 +666,7 @@ def train(
 
     obs, _ = env.reset(seed=episode_seed(cfg.seed, episode))
     ep_return, recent = 0.0, deque(maxlen=20)
-    loss_sum, q_sum, n_updates = torch.zeros(()), torch.zeros(()), 0
+    metrics = UpdateMetrics()
     next_ckpt = (step // cfg.checkpoint_every + 1) * cfg.checkpoint_every
     bar = progress_bar(
         cfg.total_steps, step, f"dqn {cfg.env_id}", disable=not cfg.progress
@@ -669,9 +693,7 @@ def train(
             loss, priority, q_mean = agent.update(batch)
             if cfg.prioritized:
                 replay.update_priorities(batch.indices, priority.numpy())
-            loss_sum += loss
-            q_sum += q_mean
-            n_updates += 1
+            metrics.add(loss, q_mean)
         if cfg.target_update == "hard" and step % cfg.target_update_every == 0:
             targets.hard_update(agent.target_net, agent.q_net)
 
@@ -689,17 +711,14 @@ def train(
                 epsilon=eps,
                 steps_per_sec=round(speed, 1),
             )
-            if n_updates:
-                row["loss"] = float(loss_sum) / n_updates
-                row["q_mean"] = float(q_sum) / n_updates
+            row.update(metrics.pop())
             if cfg.prioritized:
                 row["beta"] = replay.beta(step)
             log.log(**row)
             if tb is not None:
                 tb.add_scalar("train/episode_return", ep_return, step)
-                if n_updates:
+                if "loss" in row:
                     tb.add_scalar("train/loss", row["loss"], step)
-            loss_sum, q_sum, n_updates = torch.zeros(()), torch.zeros(()), 0
             bar.set_postfix(postfix(float(np.mean(recent)), speed))
             obs, _ = env.reset(seed=episode_seed(cfg.seed, episode))
             ep_return = 0.0
@@ -718,7 +737,17 @@ def train(
             )
             eval_steps.append(step)
             eval_means.append(mean)
-            log.log(step=step, episode=episode, eval_mean=mean, eval_std=std)
+            row = dict(
+                step=step,
+                episode=episode,
+                eval_mean=mean,
+                eval_std=std,
+                epsilon=eps,
+            )
+            row.update(metrics.pop())  # Atari episodes can outlast eval_every
+            if cfg.prioritized:
+                row["beta"] = replay.beta(step)
+            log.log(**row)
             if tb is not None:
                 tb.add_scalar("eval/mean_return", mean, step)
             bar.set_postfix({**postfix(mean, speed), "eval": f"{mean:.1f}"})
