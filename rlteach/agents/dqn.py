@@ -28,7 +28,7 @@ import torch.nn.functional as F
 from rlteach import distributional, losses, targets
 from rlteach.envs.make import check_discrete, is_atari, make_env
 from rlteach.errors import RLTeachError, require
-from rlteach.nets.qnet import QNetwork
+from rlteach.nets.qnet import QNetwork, amx_available
 from rlteach.nets.torsos import MLPTorso, NatureCNN
 from rlteach.replay.frames import FrameReplay
 from rlteach.replay.prioritized import PrioritizedReplay
@@ -183,6 +183,10 @@ class DQNConfig:
     """Show a progress bar."""
     threads: int | None = None
     """torch.set_num_threads (None leaves torch's default)."""
+    cnn_bf16: bool | None = None
+    """Run the Atari CNN under bfloat16 autocast; parameters, gradients
+    and Adam stay float32. None: on when the CPU has AMX tiles, where it
+    makes a Pong step about 1.5x faster (benchmarks/bench_floor.py)."""
 
     def validate(self) -> DQNConfig:
         """Refuse bad values with a message naming the field."""
@@ -390,8 +394,10 @@ class DQNAgent:
 
     def _build(self, obs_shape: tuple) -> QNetwork:
         cfg = self.cfg
+        bf16 = False
         if self.atari:
             torso = NatureCNN(in_channels=obs_shape[0], init=cfg.conv_init)
+            bf16 = amx_available() if cfg.cnn_bf16 is None else cfg.cnn_bf16
         else:
             torso = MLPTorso(int(np.prod(obs_shape)), hidden=cfg.mlp_torso)
         return QNetwork(
@@ -402,6 +408,7 @@ class DQNAgent:
             noisy=cfg.noisy,
             n_atoms=cfg.n_atoms if cfg.distributional else 1,
             sigma0=cfg.sigma0,
+            bf16_torso=bf16,
         )
 
     def _obs_tensor(self, obs: np.ndarray) -> torch.Tensor:

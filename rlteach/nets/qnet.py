@@ -39,6 +39,12 @@ class QNetwork(nn.Module):
         2017), where the head outputs :math:`N` logits per action.
     sigma0 : float
         Initial noise scale of the noisy layers (ignored unless ``noisy``).
+    bf16_torso : bool
+        Run the torso under bfloat16 autocast, in channels-last layout, and
+        the head in float32. For the Nature CNN on a CPU with AMX tiles
+        (:func:`amx_available`) this makes a training step about 1.5 times
+        faster (``benchmarks/bench_floor.py``); parameters, gradients and
+        the optimizer stay float32. Off by default.
 
     Notes
     -----
@@ -72,6 +78,7 @@ class QNetwork(nn.Module):
         noisy: bool = False,
         n_atoms: int = 1,
         sigma0: float = 0.5,
+        bf16_torso: bool = False,
     ) -> None:
         super().__init__()
         require(
@@ -87,6 +94,10 @@ class QNetwork(nn.Module):
         self.n_atoms = n_atoms
         self.dueling = dueling
         self.noisy = noisy
+        self.bf16_torso = bf16_torso
+        if bf16_torso:
+            # oneDNN's convolutions read NHWC directly: no reorder per call
+            torso.to(memory_format=torch.channels_last)
         linear = partial(NoisyLinear, sigma0=sigma0) if noisy else nn.Linear
         features = torso.out_features
         if dueling:
@@ -101,7 +112,13 @@ class QNetwork(nn.Module):
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         r"""Q-values [B, A] (``n_atoms == 1``) or logits [B, A, N]."""
-        features = self.torso(obs)
+        if self.bf16_torso:
+            obs = obs.contiguous(memory_format=torch.channels_last)
+            with torch.autocast(obs.device.type, dtype=torch.bfloat16):
+                features = self.torso(obs)
+            features = features.float()
+        else:
+            features = self.torso(obs)
         batch = features.shape[0]
         shape = (batch, self.n_actions, self.n_atoms)
         if self.dueling:
@@ -146,3 +163,13 @@ class QNetwork(nn.Module):
         for module in self.modules():
             if isinstance(module, NoisyLinear):
                 module.reset_noise(generator)
+
+
+def amx_available() -> bool:
+    """Whether this CPU has AMX tiles, which run bfloat16 matrix products
+    several times faster than float32 (Intel Sapphire Rapids and later)."""
+    probe = getattr(torch.cpu, "_is_amx_tile_supported", None)
+    try:
+        return bool(probe()) if probe is not None else False
+    except RuntimeError:
+        return False
