@@ -239,11 +239,12 @@ class DDPGAgent:
         self.critic.to(self.device)
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
+        # fused=True: one kernel per Adam step (as SAC and DQN)
         self.actor_optimizer = torch.optim.Adam(
-            self.actor.parameters(), lr=cfg.lr
+            self.actor.parameters(), lr=cfg.lr, fused=True
         )
         self.critic_optimizer = torch.optim.Adam(
-            self.critic.parameters(), lr=cfg.lr
+            self.critic.parameters(), lr=cfg.lr, fused=True
         )
         self.metric_names = (
             ["critic1_loss", "critic2_loss", "actor_loss", "q_mean"]

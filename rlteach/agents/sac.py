@@ -398,11 +398,13 @@ class SACAgent:
         ).to(self.device)
         # Each critic gets its own target network: a copy of the pair.
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
+        # fused=True: one kernel for the whole Adam step instead of a loop
+        # of small ops per parameter tensor (benchmarks/bench_floor.py).
         self.actor_optimizer = torch.optim.Adam(
-            self.policy.parameters(), lr=cfg.lr
+            self.policy.parameters(), lr=cfg.lr, fused=True
         )
         self.critic_optimizer = torch.optim.Adam(
-            self.critic.parameters(), lr=cfg.lr
+            self.critic.parameters(), lr=cfg.lr, fused=True
         )
         self.learn_alpha = cfg.alpha == "auto"
         init = cfg.alpha_init if self.learn_alpha else float(cfg.alpha)
@@ -410,7 +412,7 @@ class SACAgent:
             math.log(init), device=self.device, requires_grad=self.learn_alpha
         )
         self.alpha_optimizer = (
-            torch.optim.Adam([self.log_alpha], lr=cfg.lr)
+            torch.optim.Adam([self.log_alpha], lr=cfg.lr, fused=True)
             if self.learn_alpha
             else None
         )
