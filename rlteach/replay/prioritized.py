@@ -257,9 +257,12 @@ class PrioritizedReplay:
         current = self.tree[touched]
         keep = valid & (current > 0) & (touched != slot)
         new = np.where(keep, current, np.where(valid, self.max_priority, 0.0))
-        changed = new != current
-        if changed.any():
-            self.tree.update(touched[changed], new[changed])
+        changed = np.flatnonzero(new != current)
+        if changed.size:
+            # distinct slots of the ring: the tree needs no further checks
+            self.tree._set_leaves(
+                touched[changed] + self.tree.leaves, new[changed]
+            )
         return slot
 
     def sample(self, batch_size: int, step: int) -> Batch:

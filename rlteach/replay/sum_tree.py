@@ -5,8 +5,11 @@ children :math:`2j` and :math:`2j + 1`, and the :math:`L` leaves (the
 capacity rounded up to a power of two) sit at :math:`L, \dots, 2L - 1`.
 Every internal node holds the sum of its leaves, so the root is the
 total priority and a prefix-sum search costs :math:`\log_2 L` steps.
-Updates and searches move a whole batch one tree level per numpy
-operation; no Python loop runs over the batch.
+Updates and searches move a whole batch one tree level per step, a
+few numpy operations each; no Python loop runs over the batch. At a
+capacity of :math:`2^{20}` a step costs a few microseconds, almost all of
+it numpy's fixed cost per call, so the work per batch is set by the
+depth, not by the batch size.
 
 A second array holds the minimum over positive leaves (zero leaves count
 as :math:`+\infty`): prioritized replay needs :math:`\min_j P(j)` for the
@@ -25,6 +28,8 @@ from rlteach.errors import RLTeachError, require
 from rlteach.replay.base import check_indices
 
 __all__ = ["SumTree"]
+
+_CHUNK = 4096  # leaves whose ancestors one step of an update refreshes
 
 
 class SumTree:
@@ -51,9 +56,8 @@ class SumTree:
         self.leaves = 1 << self.depth
         self._sum = np.zeros(2 * self.leaves, np.float64)
         self._min = np.full(2 * self.leaves, np.inf, np.float64)
-        # row j of a pair view holds nodes 2j and 2j + 1: node j's children
-        self._sum_pairs = self._sum.reshape(-1, 2)
-        self._min_pairs = self._min.reshape(-1, 2)
+        # node >> shift for shift = 1..depth: a leaf's ancestors, bottom up
+        self._shifts = np.arange(1, self.depth + 1, dtype=np.int64)[:, None]
 
     @property
     def total(self) -> float:
@@ -99,20 +103,32 @@ class SumTree:
             )
         if idx.size == 0:
             return
-        # last occurrence of each index: unique over the reversed batch
-        nodes, first = np.unique(idx[::-1], return_index=True)
-        p = p[::-1][first]
-        nodes = nodes + self.leaves
+        if idx.size > 1:
+            # last occurrence of each index: unique over the reversed batch
+            idx, first = np.unique(idx[::-1], return_index=True)
+            p = p[::-1][first]
+        self._set_leaves(idx + self.leaves, p)
+
+    def _set_leaves(self, nodes: np.ndarray, p: np.ndarray) -> None:
+        """:meth:`update` for distinct, valid leaf nodes (no checks)."""
         self._sum[nodes] = p
         self._min[nodes] = np.where(p > 0, p, np.inf)
-        # Parents shared by several leaves are recomputed more than once,
-        # always to the same value: no need to deduplicate them.
-        for _ in range(self.depth):
-            nodes >>= 1
-            kids = self._sum_pairs[nodes]
-            self._sum[nodes] = kids[:, 0] + kids[:, 1]
-            kids = self._min_pairs[nodes]
-            self._min[nodes] = np.minimum(kids[:, 0], kids[:, 1])
+        # In chunks, so that a huge batch (a whole buffer) never builds a
+        # [depth, B] matrix of ancestors at once.
+        for start in range(0, nodes.size, _CHUNK):
+            self._refresh_ancestors(nodes[start : start + _CHUNK])
+
+    def _refresh_ancestors(self, nodes: np.ndarray) -> None:
+        """Recompute every ancestor of ``nodes`` from its two children."""
+        # Row d of ``parents`` holds the ancestors d + 1 levels up. A parent
+        # shared by several leaves is recomputed more than once, always to
+        # the same value: no need to deduplicate the rows.
+        parents = nodes >> self._shifts
+        lefts = parents << 1
+        rights = lefts + 1
+        for node, left, right in zip(parents, lefts, rights, strict=True):
+            self._sum[node] = self._sum[left] + self._sum[right]
+            self._min[node] = np.minimum(self._min[left], self._min[right])
 
     def find(self, values: Any) -> np.ndarray:
         r"""Leaves whose prefix-sum interval contains each value.
@@ -126,10 +142,10 @@ class SumTree:
         u = np.asarray(values, dtype=np.float64).reshape(-1).copy()
         node = np.ones(u.shape, np.int64)
         for _ in range(self.depth):
-            kids = self._sum_pairs[node]
-            right = (u >= kids[:, 0]) & (kids[:, 1] > 0)
-            u -= kids[:, 0] * right
-            node <<= 1
+            node <<= 1  # the left child
+            left = self._sum[node]
+            right = (u >= left) & (self._sum[node + 1] > 0)
+            u -= left * right
             node += right
         return node - self.leaves
 
