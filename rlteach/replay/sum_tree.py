@@ -1,4 +1,4 @@
-r"""A vectorised sum tree (and block minima) over replay priorities.
+r"""A vectorised sum tree (and min tree) over replay priorities.
 
 The tree is a flat array: node 1 is the root, node :math:`j` has
 children :math:`2j` and :math:`2j + 1`, and the :math:`L` leaves (the
@@ -12,12 +12,9 @@ it numpy's fixed cost per call, so the work per batch is set by the
 depth, not by the batch size; searches cross the top ten levels in one
 jump (:meth:`SumTree.find`).
 
-A second array holds the minimum over the positive leaves of each block
-of 64 consecutive leaves (zero leaves count as :math:`+\infty`):
-prioritized replay needs :math:`\min_j P(j)` for the largest importance
-weight, and the minimum of the block minima gives it. An update rescans
-only the blocks it touched, about 3 times cheaper at :math:`2^{20}`
-leaves than a second tree refreshed level by level.
+A second array holds the minimum over positive leaves (zero leaves count
+as :math:`+\infty`): prioritized replay needs :math:`\min_j P(j)` for the
+largest importance weight.
 """
 
 from __future__ import annotations
@@ -34,7 +31,6 @@ from rlteach.replay.base import check_indices
 __all__ = ["SumTree"]
 
 _CHUNK = 4096  # leaves whose ancestors one step of an update refreshes
-_MIN_BLOCK = 64  # leaves per block of the minima
 
 
 class SumTree:
@@ -60,11 +56,7 @@ class SumTree:
         self.depth = max(int(np.ceil(np.log2(self.capacity))), 0)
         self.leaves = 1 << self.depth
         self._sum = np.zeros(2 * self.leaves, np.float64)
-        block = min(_MIN_BLOCK, self.leaves)
-        self._block_shift = block.bit_length() - 1
-        self._min = np.full(self.leaves // block, np.inf, np.float64)
-        # row b: the priorities of leaves b * block .. (b + 1) * block - 1
-        self._leaf_blocks = self._sum[self.leaves :].reshape(-1, block)
+        self._min = np.full(2 * self.leaves, np.inf, np.float64)
         # node >> shift for shift = 1..depth: a leaf's ancestors, bottom up
         self._shifts = np.arange(1, self.depth + 1, dtype=np.int64)[:, None]
         self._jump = min(self.depth, 10)  # levels find crosses at once
@@ -77,11 +69,11 @@ class SumTree:
     @property
     def min(self) -> float:
         r""":math:`\min \{p_i : p_i > 0\}`; ``inf`` when every leaf is 0."""
-        return float(self._min.min())
+        return float(self._min[1])
 
     @property
     def nbytes(self) -> int:
-        """Bytes of the tree and the block minima."""
+        """Bytes of the two trees."""
         return int(self._sum.nbytes + self._min.nbytes)
 
     def __getitem__(self, indices: Any) -> np.ndarray:
@@ -122,17 +114,14 @@ class SumTree:
     def _set_leaves(self, nodes: np.ndarray, p: np.ndarray) -> None:
         """:meth:`update` for distinct, valid leaf nodes (no checks)."""
         self._sum[nodes] = p
+        self._min[nodes] = np.where(p > 0, p, np.inf)
         # In chunks, so that a huge batch (a whole buffer) never builds a
-        # [depth, B] matrix of ancestors or a [B, 64] block of leaves.
+        # [depth, B] matrix of ancestors at once.
         for start in range(0, nodes.size, _CHUNK):
-            self._refresh(nodes[start : start + _CHUNK])
+            self._refresh_ancestors(nodes[start : start + _CHUNK])
 
-    def _refresh(self, nodes: np.ndarray) -> None:
-        """Recompute the block minima and the ancestors of ``nodes``."""
-        # a block touched twice is rescanned twice, to the same minimum
-        blocks = (nodes - self.leaves) >> self._block_shift
-        values = self._leaf_blocks[blocks]
-        self._min[blocks] = np.where(values > 0, values, np.inf).min(axis=1)
+    def _refresh_ancestors(self, nodes: np.ndarray) -> None:
+        """Recompute every ancestor of ``nodes`` from its two children."""
         # Row d of ``parents`` holds the ancestors d + 1 levels up. A parent
         # shared by several leaves is recomputed more than once, always to
         # the same value: no need to deduplicate the rows.
@@ -141,6 +130,7 @@ class SumTree:
         rights = lefts + 1
         for node, left, right in zip(parents, lefts, rights, strict=True):
             self._sum[node] = self._sum[left] + self._sum[right]
+            self._min[node] = np.minimum(self._min[left], self._min[right])
 
     def find(self, values: Any) -> np.ndarray:
         r"""Leaves whose prefix-sum interval contains each value.
@@ -149,9 +139,9 @@ class SumTree:
         :math:`\sum_{j<i} p_j \le u < \sum_{j \le i} p_j`, all descents of
         the batch together. The top levels are crossed in one jump: a
         binary search in the running sum of the :math:`2^{10}` nodes ten
-        levels down picks each value's subtree (the same answer as ten
-        steps of descent, in two numpy calls). From there the descents go
-        down one level per step. A descent never enters a subtree of zero
+        levels down picks each value's subtree, the one ten steps of
+        descent would reach, in two numpy calls. From there the descents
+        go down one level per step. A descent never enters a subtree of zero
         mass, so a zero-priority leaf is never returned (even when
         rounding pushes :math:`u` to the total).
         """
@@ -197,8 +187,12 @@ class SumTree:
         return self.find(u)
 
     def state_dict(self) -> dict[str, Any]:
-        """Capacity and the tree (shared memory, as a tensor)."""
-        return {"capacity": self.capacity, "sum": torch.from_numpy(self._sum)}
+        """Capacity and the tree arrays (shared memory, as tensors)."""
+        return {
+            "capacity": self.capacity,
+            "sum": torch.from_numpy(self._sum),
+            "min": torch.from_numpy(self._min),
+        }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore :meth:`state_dict` into a tree of the same capacity."""
@@ -207,11 +201,8 @@ class SumTree:
             f"saved sum tree has capacity {state['capacity']}, this one "
             f"{self.capacity}",
         )
-        value = state["sum"]
-        if isinstance(value, Tensor):
-            value = value.numpy()
-        np.copyto(self._sum, np.asarray(value, dtype=np.float64))
-        # the block minima follow from the leaves (older states also held
-        # a min tree; it is not needed)
-        leaves = self._leaf_blocks
-        self._min[:] = np.where(leaves > 0, leaves, np.inf).min(axis=1)
+        for name, target in (("sum", self._sum), ("min", self._min)):
+            value = state[name]
+            if isinstance(value, Tensor):
+                value = value.numpy()
+            np.copyto(target, np.asarray(value, dtype=np.float64))
