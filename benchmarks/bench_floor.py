@@ -79,9 +79,9 @@ REPEATS = {"tiny": 1, "quick": 2, "full": 3}
 def parts(setup: agents.Setup, kind: str, calls: int) -> dict:
     """Seconds per call of each part of a training step but the update.
 
-    ``add`` continues the episode the replay holds (one real env step per
-    call, minus the time of an env step alone, measured on a second env
-    of the same id so that the stored episode stays continuous).
+    ``add`` stores transitions that continue the episode the replay
+    holds, recorded beforehand; env steps are timed on a second env of
+    the same id, so that the stored episode stays continuous.
     """
     from rlteach.envs import make_env
 
@@ -117,11 +117,17 @@ def parts(setup: agents.Setup, kind: str, calls: int) -> dict:
         if term or trunc:
             env2.reset()
 
-    def step_and_add():
-        o = setup.obs
+    # transitions that continue the stored episode, recorded untimed
+    stream, o = [], setup.obs
+    for _ in range(calls):
         nxt, r, term, trunc, _ = setup.env.step(env_action)
-        replay.add(o, action, float(r), nxt, term, trunc)
-        setup.obs = setup.env.reset()[0] if term or trunc else nxt
+        stream.append((o, action, float(r), nxt, term, trunc))
+        o = setup.env.reset()[0] if term or trunc else nxt
+    setup.obs = o
+    pending = iter(stream)
+
+    def add():
+        replay.add(*next(pending))
 
     out = {
         name: common.per_call(fn, calls)
@@ -129,14 +135,10 @@ def parts(setup: agents.Setup, kind: str, calls: int) -> dict:
             ("env_step", step),
             ("act", act),
             ("sample", sample),
-            ("step_and_add", step_and_add),
+            ("add", add),
         )
     }
     env2.close()
-    out["add"] = {
-        k: max(out["step_and_add"][k] - out["env_step"][k], 0.0)
-        for k in ("wall", "cpu")
-    }
     return out
 
 
@@ -289,7 +291,9 @@ def bf16_error(setup: agents.Setup) -> dict[str, float]:
         q = setup.agent.expected_q(net, obs)  # [B, A], C51 too
         y = q.detach().max(dim=1).values + 0.1  # a TD-like target
         bellman_loss(q[torch.arange(len(act)), act], y, "huber").backward()
-        grads.append(torch.cat([p.grad.reshape(-1) for p in net.parameters()]))
+        grads.append(
+            torch.cat([p.grad.reshape(-1) for p in net.parameters()]).double()
+        )
         qs.append(q.detach())
     q32, q16 = qs
     cos = torch.nn.functional.cosine_similarity(grads[0], grads[1], dim=0)
