@@ -186,7 +186,7 @@ class DQNConfig:
     cnn_bf16: bool | None = None
     """Run the Atari CNN under bfloat16 autocast; parameters, gradients
     and Adam stay float32. None: on when the CPU has AMX tiles, where it
-    makes a Pong step about 1.5x faster (benchmarks/bench_floor.py)."""
+    makes a Pong update about 1.5x faster (benchmarks/bench_floor.py)."""
 
     def validate(self) -> DQNConfig:
         """Refuse bad values with a message naming the field."""

@@ -42,7 +42,7 @@ class QNetwork(nn.Module):
     bf16_torso : bool
         Run the torso under bfloat16 autocast, in channels-last layout, and
         the head in float32. For the Nature CNN on a CPU with AMX tiles
-        (:func:`amx_available`) this makes a training step about 1.5 times
+        (:func:`amx_available`) this makes a gradient step about 1.5 times
         faster (``benchmarks/bench_floor.py``); parameters, gradients and
         the optimizer stay float32. Off by default.
 

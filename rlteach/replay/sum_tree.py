@@ -139,11 +139,12 @@ class SumTree:
         :math:`\sum_{j<i} p_j \le u < \sum_{j \le i} p_j`, all descents of
         the batch together. The top levels are crossed in one jump: a
         binary search in the running sum of the :math:`2^{10}` nodes ten
-        levels down picks each value's subtree, the one ten steps of
-        descent would reach, in two numpy calls. From there the descents
-        go down one level per step. A descent never enters a subtree of zero
-        mass, so a zero-priority leaf is never returned (even when
-        rounding pushes :math:`u` to the total).
+        levels down (of the leaves, in a smaller tree) picks each value's
+        subtree, the one ten steps of descent would reach, in two numpy
+        calls. From there the descents go down one level per step. A
+        descent never enters a subtree of zero mass, so a zero-priority
+        leaf is never returned (even when rounding pushes :math:`u` to
+        the total).
         """
         u = np.asarray(values, dtype=np.float64).reshape(-1).copy()
         first = 1 << self._jump  # nodes _jump levels down: first..2 first-1
