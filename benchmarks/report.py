@@ -71,7 +71,10 @@ def report(folder: Path) -> str:
         if name in r
         for key, t in r[name]["targets"].items()
     ]
-    parts.append(table(["target", "wanted", "measured", "met"], targets))
+    parts.append(
+        "**Targets.**\n\n"
+        + table(["target", "wanted", "measured", "met"], targets)
+    )
     if "sac" in r or "dqn" in r:
         rows = []
         for name in ("sac", "dqn"):
@@ -87,7 +90,9 @@ def report(folder: Path) -> str:
                     ]
                 )
         parts.append(
-            table(
+            "**1, 2. Training speed**: SAC seed preset on Hopper-v5, DQN "
+            "Pong preset and Rainbow on PongNoFrameskip-v4.\n\n"
+            + table(
                 [
                     "training loop",
                     "env steps/s",
@@ -102,7 +107,9 @@ def report(folder: Path) -> str:
     if "floor" in r:
         fl = r["floor"]
         parts.append(
-            table(
+            "**3. The floor**: one gradient step alone against a whole "
+            "training step, and the other parts of the step (ms).\n\n"
+            + table(
                 [
                     "agent",
                     "floor ms",
@@ -150,7 +157,9 @@ def report(folder: Path) -> str:
             )
         )
         parts.append(
-            table(
+            "**3. Each optimisation** against what it replaced, "
+            "alternating in one run.\n\n"
+            + table(
                 [
                     "optimisation",
                     "ms",
@@ -195,7 +204,8 @@ def report(folder: Path) -> str:
         )
     if "replay" in r:
         parts.append(
-            table(
+            "**4. Atari replay memory.**\n\n"
+            + table(
                 [
                     "Atari replay",
                     "bytes / transition",
@@ -219,8 +229,14 @@ def report(folder: Path) -> str:
         )
     for name, unit in (("per", "µs"), ("c51", "µs")):
         if name in r:
+            caption = {
+                "per": "**5. Prioritized replay**, capacity 1M, batch 32.",
+                "c51": "**6. C51 projection**, 32 × 51 atoms.",
+            }[name]
             parts.append(
-                table(
+                caption
+                + "\n\n"
+                + table(
                     [f"{name} (batch 32)", unit, f"CPU {unit}", "× rlteach"],
                     [
                         [x["case"], x["us"], x["cpu_us"], x["x_rlteach_tree"]]
@@ -234,7 +250,10 @@ def report(folder: Path) -> str:
         b = r["book"]
         rows = [[c["chapter"], c["seconds"], c["current"]] for c in b["rows"]]
         rows.append(["all chapters", b["book_seconds_total"], ""])
-        parts.append(table(["chapter", "seconds", "code unchanged"], rows))
+        parts.append(
+            "**7. Book execution**, seconds per chapter.\n\n"
+            + table(["chapter", "seconds", "code unchanged"], rows)
+        )
         t = b["pytest"]
         if t.get("seconds") is not None:
             parts.append(
