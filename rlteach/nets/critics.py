@@ -9,14 +9,12 @@ counterpart here (the seed's 3.5.3).
 
 from __future__ import annotations
 
-from functools import partial
-
 import torch
 from torch import Tensor, nn
 
 from rlteach.errors import require
 from rlteach.nets.mlp import mlp
-from rlteach.nets.noisy import NoisyLinear
+from rlteach.nets.noisy import NoisyLinear, linear_layer
 
 __all__ = ["DeterministicActor", "QCritic", "TwinQ"]
 
@@ -60,7 +58,7 @@ class QCritic(nn.Module):
             obs_dim >= 1 and act_dim >= 1,
             f"obs_dim={obs_dim} and act_dim={act_dim} must be >= 1",
         )
-        linear = partial(NoisyLinear, sigma0=sigma0) if noisy else nn.Linear
+        linear = linear_layer(noisy, sigma0)
         self.net = mlp(obs_dim + act_dim, 1, tuple(hidden), linear=linear)
 
     def forward(self, obs: Tensor, action: Tensor) -> Tensor:
@@ -140,7 +138,7 @@ class DeterministicActor(nn.Module):
             obs_dim >= 1 and act_dim >= 1,
             f"obs_dim={obs_dim} and act_dim={act_dim} must be >= 1",
         )
-        linear = partial(NoisyLinear, sigma0=sigma0) if noisy else nn.Linear
+        linear = linear_layer(noisy, sigma0)
         self.net = mlp(obs_dim, act_dim, tuple(hidden), linear=linear)
 
     def forward(self, obs: Tensor) -> Tensor:

@@ -18,7 +18,6 @@ density in the env's own bounds when they are needed.
 from __future__ import annotations
 
 import math
-from functools import partial
 
 import torch
 import torch.nn.functional as F
@@ -26,7 +25,7 @@ from torch import Tensor, nn
 
 from rlteach.errors import require
 from rlteach.nets.mlp import mlp
-from rlteach.nets.noisy import NoisyLinear
+from rlteach.nets.noisy import NoisyLinear, linear_layer
 
 __all__ = [
     "SquashedGaussianPolicy",
@@ -225,7 +224,7 @@ class SquashedGaussianPolicy(nn.Module):
         self.act_dim = act_dim
         self.log_std_min = float(lo)
         self.log_std_max = float(hi)
-        linear = partial(NoisyLinear, sigma0=sigma0) if noisy else nn.Linear
+        linear = linear_layer(noisy, sigma0)
         self.net = mlp(obs_dim, 2 * act_dim, tuple(hidden), linear=linear)
 
     def distribution_params(self, obs: Tensor) -> tuple[Tensor, Tensor]:

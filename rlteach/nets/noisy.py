@@ -7,6 +7,7 @@ fully connected layers: the network learns how much noise each weight keeps.
 from __future__ import annotations
 
 import math
+from functools import partial
 
 import torch
 from torch import nn
@@ -181,3 +182,11 @@ class NoisyLinear(nn.Module):
             f"in_features={self.in_features}, "
             f"out_features={self.out_features}, sigma0={self.sigma0}"
         )
+
+
+def linear_layer(noisy: bool, sigma0: float):
+    """The layer factory ``(in, out) -> module`` of a network: NoisyLinear
+    with ``sigma0`` when ``noisy``, else ``nn.Linear``."""
+    if noisy:
+        return partial(NoisyLinear, sigma0=sigma0)
+    return nn.Linear

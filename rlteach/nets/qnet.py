@@ -2,15 +2,13 @@ r"""The DQN-family Q-network: one class, Rainbow's options as flags."""
 
 from __future__ import annotations
 
-from functools import partial
-
 import torch
 from torch import nn
 
 from rlteach.errors import require
 from rlteach.nets.dueling import dueling_aggregate
 from rlteach.nets.mlp import mlp
-from rlteach.nets.noisy import NoisyLinear
+from rlteach.nets.noisy import NoisyLinear, linear_layer
 
 
 class QNetwork(nn.Module):
@@ -98,7 +96,7 @@ class QNetwork(nn.Module):
         if bf16_torso:
             # oneDNN's convolutions read NHWC directly: no reorder per call
             torso.to(memory_format=torch.channels_last)
-        linear = partial(NoisyLinear, sigma0=sigma0) if noisy else nn.Linear
+        linear = linear_layer(noisy, sigma0)
         features = torso.out_features
         if dueling:
             self.value = mlp(features, n_atoms, (hidden,), linear=linear)
