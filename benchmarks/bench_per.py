@@ -4,7 +4,9 @@ Time to sample a batch of 32 proportionally to priority and then set the
 32 new priorities, for
 
 - rlteach's :class:`~rlteach.replay.sum_tree.SumTree` (vectorised: one
-  numpy step per tree level for the whole batch), target <= 100 us;
+  numpy step per tree level for the whole batch; fan-out 32), target
+  <= 100 us, and the same tree with fan-out 2 (a binary tree, 5x the
+  levels);
 - rlteach's :class:`~rlteach.replay.prioritized.PrioritizedReplay`
   (the tree plus importance weights, the batch gathered from storage and
   the priorities computed from TD errors);
@@ -41,12 +43,22 @@ BATCH = 32
 
 
 class LoopSumTree:
-    """The textbook sum tree: one Python descent per sample and one walk
-    to the root per changed priority (same flat layout as rlteach's)."""
+    """The textbook binary sum tree: one Python descent per sample and one
+    walk to the root per changed priority. Node 1 is the root, node j has
+    children 2j and 2j + 1, the leaves sit at L..2L-1."""
 
-    def __init__(self, sums: np.ndarray, leaves: int) -> None:
-        self.tree = sums.copy()
-        self.leaves = leaves
+    def __init__(self, priorities: np.ndarray) -> None:
+        self.leaves = 1 << int(np.ceil(np.log2(priorities.size)))
+        self.tree = np.zeros(2 * self.leaves)
+        self.tree[self.leaves : self.leaves + priorities.size] = priorities
+        level = self.leaves
+        while level > 1:
+            half = level // 2
+            self.tree[half:level] = (
+                self.tree[level : 2 * level : 2]
+                + self.tree[level + 1 : 2 * level : 2]
+            )
+            level = half
 
     def find(self, u: float) -> int:
         node = 1
@@ -105,14 +117,23 @@ def run(size: str = "full", repeats: int | None = None, threads: int = 1):
     per = filled_per(capacity)
     tree = per.tree
     rng = np.random.default_rng(1)
-    loop_tree = LoopSumTree(tree._sum, tree.leaves)
     prios = tree[np.arange(capacity)].copy()
+    loop_tree = LoopSumTree(prios)
     td = torch.rand(BATCH)
     new_p = rng.random(BATCH) + 0.01
 
     def sum_tree():
         idx = tree.sample(BATCH, rng)
         tree.update(idx, new_p)
+
+    from rlteach.replay.sum_tree import SumTree
+
+    binary = SumTree(capacity, fanout=2)
+    binary.update(np.arange(capacity), prios)
+
+    def binary_tree():
+        idx = binary.sample(BATCH, rng)
+        binary.update(idx, new_p)
 
     def prioritized():
         batch = per.sample(BATCH, 1000)
@@ -138,6 +159,7 @@ def run(size: str = "full", repeats: int | None = None, threads: int = 1):
     samples = common.alternate(
         {
             "sum_tree": lambda: common.per_call(sum_tree, calls),
+            "binary_tree": lambda: common.per_call(binary_tree, calls),
             "prioritized": lambda: common.per_call(prioritized, calls),
             "python_loop": lambda: common.per_call(python_loop, heavy),
             "choice": lambda: common.per_call(choice, heavy),
@@ -148,6 +170,7 @@ def run(size: str = "full", repeats: int | None = None, threads: int = 1):
     )
     labels = {
         "sum_tree": "rlteach SumTree: sample 32 + update 32",
+        "binary_tree": "the same, fan-out 2 (a binary tree)",
         "prioritized": "rlteach PrioritizedReplay: sample (gather, IS "
         "weights) + update_priorities",
         "python_loop": "Python-loop sum tree, one sample at a time",
@@ -170,9 +193,9 @@ def run(size: str = "full", repeats: int | None = None, threads: int = 1):
             }
         )
     common.print_table(
-        f"Prioritized replay, capacity {capacity:,} (tree depth "
-        f"{tree.depth}), batch {BATCH}: microseconds per call (medians of "
-        f"{repeats})",
+        f"Prioritized replay, capacity {capacity:,} (fan-out "
+        f"{tree.fanout}, {tree.depth} levels below the top), batch {BATCH}: "
+        f"microseconds per call (medians of {repeats})",
         ["case", "us", "CPU us", "time / rlteach"],
         [[r["case"], r["us"], r["cpu_us"], r["x_rlteach_tree"]] for r in rows],
     )
@@ -181,6 +204,7 @@ def run(size: str = "full", repeats: int | None = None, threads: int = 1):
         NAME,
         settings={
             "capacity": capacity,
+            "tree_fanout": tree.fanout,
             "tree_depth": tree.depth,
             "batch": BATCH,
             "size": size,

@@ -114,8 +114,9 @@ def test_fast_benchmarks_write_records(tmp_path):
     c51 = check_record(out / "c51.json", "c51")
     assert c51["settings"]["results_equal"] is True
     per = check_record(out / "per.json", "per")
-    assert [r["key"] for r in per["rows"]][:4] == [
+    assert [r["key"] for r in per["rows"]][:5] == [
         "sum_tree",
+        "binary_tree",
         "prioritized",
         "python_loop",
         "choice",

@@ -221,10 +221,11 @@ def test_memory_per_transition_fits_the_seed_3m_buffer():
     assert per_slot == small.nbytes / 100  # nothing but per-slot arrays
     assert per_slot <= 7200
     assert per_slot * 3_000_000 <= 22e9
-    # with prioritized replay: two float64 trees over 2^22 leaves
-    leaves = 1 << int(np.ceil(np.log2(3_000_000)))
-    assert SumTree(1000).nbytes == 2 * 2 * 1024 * 8
-    assert per_slot * 3_000_000 + 2 * 2 * leaves * 8 <= 22e9
+    # with prioritized replay: two float64 trees, each a little over one
+    # float per slot with fan-out 32 (the leaves, then 1/32 of them, ...)
+    tree = SumTree(3_000_000)
+    assert 3_000_000 * 2 * 8 < tree.nbytes < 3_000_000 * 2 * 8 * 1.04
+    assert per_slot * 3_000_000 + tree.nbytes <= 22e9
 
 
 def test_state_dict_round_trip_through_torch_weights_only():

@@ -260,9 +260,7 @@ class PrioritizedReplay:
         changed = np.flatnonzero(new != current)
         if changed.size:
             # distinct slots of the ring: the tree needs no further checks
-            self.tree._set_leaves(
-                touched[changed] + self.tree.leaves, new[changed]
-            )
+            self.tree.set_leaves(touched[changed], new[changed])
         return slot
 
     def sample(self, batch_size: int, step: int) -> Batch:

@@ -1,20 +1,38 @@
 r"""A vectorised sum tree (and min tree) over replay priorities.
 
-The tree is a flat array: node 1 is the root, node :math:`j` has
-children :math:`2j` and :math:`2j + 1`, and the :math:`L` leaves (the
-capacity rounded up to a power of two) sit at :math:`L, \dots, 2L - 1`.
-Every internal node holds the sum of its leaves, so the root is the
-total priority and a prefix-sum search costs :math:`\log_2 L` steps.
-Updates and searches move a whole batch one tree level per step, a
-few numpy operations each; no Python loop runs over the batch. At a
-capacity of :math:`2^{20}` a step costs a few microseconds, almost all of
-it numpy's fixed cost per call, so the work per batch is set by the
-depth, not by the batch size; searches cross the top ten levels in one
-jump (:meth:`SumTree.find`).
+Every internal node holds the sum of the leaves below it, so a prefix-sum
+search walks one path down to a leaf and a priority change refreshes the
+one path above it. The textbook tree is binary; this one has a *fan-out*
+:math:`F` (32 by default, any :math:`F \ge 2` works): each node has
+:math:`F` children, and the tree over :math:`N` leaves has
+:math:`\lceil \log_F N \rceil` levels, 4 instead of 20 at
+:math:`N = 10^6`.
 
-A second array holds the minimum over positive leaves (zero leaves count
-as :math:`+\infty`): prioritized replay needs :math:`\min_j P(j)` for the
-largest importance weight.
+Why not binary: updates and searches move a whole batch one level per
+step with a handful of numpy calls, and at batch 32 each call costs about
+a microsecond whatever its size, so the time is set by the number of
+levels. With :math:`F = 32` a step of the descent reads all 32 children
+of each of the batch's nodes and takes their running sum, 16 times the
+arithmetic of a binary step but still a few microseconds, and there are
+five times fewer steps.
+
+The levels near the root have few nodes, and nothing is gained by storing
+them: the tree stops at its first level with at most ``top`` nodes (4,096
+by default; 992 nodes at :math:`N = 10^6`). The total is the sum of that
+level, and a search starts with a binary search in its running sum, one
+numpy call instead of a descent. ``SumTree(n, fanout=2, top=1)`` is the
+full binary tree of the book's drawing; every choice returns the same
+leaves.
+
+Storage: level :math:`d` (level 0 is the top, the leaves are level
+:math:`D`) is a numpy array whose length is a multiple of :math:`F`, so
+``level.reshape(-1, F)[j]`` are the children of node :math:`j` one level
+up. The levels are views into one flat array (top first), which is what
+:meth:`SumTree.state_dict` saves.
+
+A second tree of the same shape holds the minimum over positive leaves
+(zero leaves count as :math:`+\infty`): prioritized replay needs
+:math:`\min_j P(j)` for the largest importance weight.
 """
 
 from __future__ import annotations
@@ -30,7 +48,19 @@ from rlteach.replay.base import check_indices
 
 __all__ = ["SumTree"]
 
-_CHUNK = 4096  # leaves whose ancestors one step of an update refreshes
+_CHUNK = 4096  # leaves whose ancestors one pass of an update refreshes
+_JUMP = 4096  # find starts at the deepest level with at most this many nodes
+
+
+def _level_sizes(capacity: int, fanout: int) -> list[int]:
+    """Lengths of the levels, root first; each below the root is padded
+    to a multiple of ``fanout``."""
+    sizes, nodes = [], capacity
+    while nodes > 1:
+        padded = -(-nodes // fanout) * fanout
+        sizes.append(padded)
+        nodes = padded // fanout
+    return [1, *sizes[::-1]]
 
 
 class SumTree:
@@ -40,53 +70,83 @@ class SumTree:
     ----------
     capacity : int
         Number of leaves used (slots of the replay ring).
+    fanout : int
+        Children per node, :math:`F \ge 2` (default 32).
+    top : int
+        The tree keeps its levels from the first with at most ``top``
+        nodes down to the leaves (1 keeps the root).
 
     Attributes
     ----------
-    leaves : int
-        :math:`L`, ``capacity`` rounded up to a power of two.
+    depth : int
+        :math:`D`, levels below the top level (steps of a descent).
     """
 
-    def __init__(self, capacity: int) -> None:
+    def __init__(
+        self, capacity: int, fanout: int = 32, top: int = 4096
+    ) -> None:
         require(
             isinstance(capacity, int | np.integer) and capacity >= 1,
             f"capacity={capacity!r} must be an integer >= 1",
         )
-        self.capacity = int(capacity)
-        self.depth = max(int(np.ceil(np.log2(self.capacity))), 0)
-        self.leaves = 1 << self.depth
-        self._sum = np.zeros(2 * self.leaves, np.float64)
-        self._min = np.full(2 * self.leaves, np.inf, np.float64)
-        # node >> shift for shift = 1..depth: a leaf's ancestors, bottom up
-        self._shifts = np.arange(1, self.depth + 1, dtype=np.int64)[:, None]
-        self._jump = min(self.depth, 10)  # levels find crosses at once
+        require(
+            isinstance(fanout, int | np.integer) and fanout >= 2,
+            f"fanout={fanout!r} must be an integer >= 2",
+        )
+        require(
+            isinstance(top, int | np.integer) and top >= 1,
+            f"top={top!r} must be an integer >= 1",
+        )
+        self.capacity, self.fanout = int(capacity), int(fanout)
+        sizes = _level_sizes(self.capacity, self.fanout)
+        # keep the levels from the first with at most `top` nodes down
+        sizes = sizes[max(d for d, n in enumerate(sizes) if n <= top) :]
+        self.depth = len(sizes) - 1
+        self.top = int(top)
+        self._flat_sum = np.zeros(sum(sizes), np.float64)
+        self._flat_min = np.full(sum(sizes), np.inf, np.float64)
+        ends = np.cumsum(sizes)
+        spans = list(zip(ends - sizes, ends, strict=True))
+        self._sums = [self._flat_sum[a:b] for a, b in spans]
+        self._mins = [self._flat_min[a:b] for a, b in spans]
+        # the same levels as rows of F children: _sum_blocks[d][j] are the
+        # children (on level d + 1) of node j of level d
+        f = self.fanout
+        self._sum_blocks = [s.reshape(-1, f) for s in self._sums[1:]]
+        self._min_blocks = [m.reshape(-1, f) for m in self._mins[1:]]
 
     @property
     def total(self) -> float:
         r""":math:`\sum_i p_i`."""
-        return float(self._sum[1])
+        return float(self._sums[0].sum())
 
     @property
     def min(self) -> float:
         r""":math:`\min \{p_i : p_i > 0\}`; ``inf`` when every leaf is 0."""
-        return float(self._min[1])
+        return float(self._mins[0].min())
 
     @property
     def nbytes(self) -> int:
         """Bytes of the two trees."""
-        return int(self._sum.nbytes + self._min.nbytes)
+        return int(self._flat_sum.nbytes + self._flat_min.nbytes)
+
+    def level(self, depth: int) -> np.ndarray:
+        """The sums on level ``depth`` (0 = the top); a read-only view."""
+        view = self._sums[depth].view()
+        view.flags.writeable = False
+        return view
 
     def __getitem__(self, indices: Any) -> np.ndarray:
         """Leaf priorities :math:`p_i` of ``indices`` (float64)."""
         scalar = np.ndim(indices) == 0
         idx = check_indices(indices, self.capacity)
-        values = self._sum[idx + self.leaves]
+        values = self._sums[-1][idx]
         return values[0] if scalar else values
 
     def update(self, indices: Any, priorities: Any) -> None:
         r"""Set :math:`p_i` for a batch and refresh all their ancestors.
 
-        A repeated index keeps its *last* priority. Each level is
+        A repeated index keeps its *last* priority. Each ancestor is
         recomputed from its children (not patched by differences), so
         duplicates cannot double-count and no rounding error accumulates.
         """
@@ -98,7 +158,7 @@ class SumTree:
             raise RLTeachError(
                 f"got {idx.size} indices but {p.size} priorities"
             )
-        if not (np.isfinite(p).all() and (p >= 0).all()):
+        if idx.size and not (0.0 <= p.min() and p.max() < np.inf):  # NaN too
             raise RLTeachError(
                 "priorities must be finite and >= 0 (a NaN or infinite TD "
                 "error or loss reached the replay buffer)"
@@ -109,59 +169,57 @@ class SumTree:
             # last occurrence of each index: unique over the reversed batch
             idx, first = np.unique(idx[::-1], return_index=True)
             p = p[::-1][first]
-        self._set_leaves(idx + self.leaves, p)
+        self.set_leaves(idx, p)
 
-    def _set_leaves(self, nodes: np.ndarray, p: np.ndarray) -> None:
-        """:meth:`update` for distinct, valid leaf nodes (no checks)."""
-        self._sum[nodes] = p
-        self._min[nodes] = np.where(p > 0, p, np.inf)
-        # In chunks, so that a huge batch (a whole buffer) never builds a
-        # [depth, B] matrix of ancestors at once.
-        for start in range(0, nodes.size, _CHUNK):
-            self._refresh_ancestors(nodes[start : start + _CHUNK])
+    def set_leaves(self, leaves: np.ndarray, p: np.ndarray) -> None:
+        """:meth:`update` for distinct, valid int64 leaves (no checks)."""
+        self._sums[-1][leaves] = p
+        self._mins[-1][leaves] = np.where(p > 0, p, np.inf)
+        # In chunks, so that a huge batch (a whole buffer) never gathers a
+        # [B, F] block per level at once.
+        for start in range(0, leaves.size, _CHUNK):
+            self._refresh_ancestors(leaves[start : start + _CHUNK])
 
     def _refresh_ancestors(self, nodes: np.ndarray) -> None:
-        """Recompute every ancestor of ``nodes`` from its two children."""
-        # Row d of ``parents`` holds the ancestors d + 1 levels up. A parent
-        # shared by several leaves is recomputed more than once, always to
-        # the same value: no need to deduplicate the rows.
-        parents = nodes >> self._shifts
-        lefts = parents << 1
-        rights = lefts + 1
-        for node, left, right in zip(parents, lefts, rights, strict=True):
-            self._sum[node] = self._sum[left] + self._sum[right]
-            self._min[node] = np.minimum(self._min[left], self._min[right])
+        """Recompute every ancestor of leaves ``nodes`` from its children."""
+        # A parent shared by several leaves is recomputed more than once,
+        # always to the same value: no need to deduplicate.
+        for d in range(self.depth - 1, -1, -1):
+            nodes = nodes // self.fanout  # the parents, on level d
+            sums = self._sum_blocks[d].take(nodes, axis=0)  # [B, F]
+            mins = self._min_blocks[d].take(nodes, axis=0)
+            self._sums[d][nodes] = sums.sum(axis=1)
+            self._mins[d][nodes] = mins.min(axis=1)
 
     def find(self, values: Any) -> np.ndarray:
         r"""Leaves whose prefix-sum interval contains each value.
 
         For :math:`u \in [0, \text{total})` returns the :math:`i` with
         :math:`\sum_{j<i} p_j \le u < \sum_{j \le i} p_j`, all descents of
-        the batch together. The top levels are crossed in one jump: a
-        binary search in the running sum of the :math:`2^{10}` nodes ten
-        levels down (of the leaves, in a smaller tree) picks each value's
-        subtree, the one ten steps of descent would reach, in two numpy
-        calls. From there the descents go down one level per step. A
-        descent never enters a subtree of zero mass, so a zero-priority
-        leaf is never returned (even when rounding pushes :math:`u` to
-        the total).
+        the batch together. A binary search in the running sum of the top
+        level (the first with at most ``top`` nodes) picks the node each
+        descent starts from. Below,
+        each step reads the :math:`F` children of every current node, and
+        the child is the first whose running sum passes :math:`u`;
+        :math:`u` loses the mass of the children skipped. A value at or
+        (by rounding) above a node's mass is pulled just below it, so a
+        descent never enters a subtree of zero mass and a zero-priority
+        leaf is never returned.
         """
-        u = np.asarray(values, dtype=np.float64).reshape(-1).copy()
-        first = 1 << self._jump  # nodes _jump levels down: first..2 first-1
-        cum = np.cumsum(self._sum[first : 2 * first])
-        # the first node whose running sum passes u; a u at the total goes
-        # to the last node with mass
-        j = np.searchsorted(cum, u, side="right")
-        j = np.minimum(j, np.searchsorted(cum, cum[-1]))
-        u -= np.where(j > 0, cum[j - 1], 0.0)
-        node = first + j
-        for _ in range(self.depth - self._jump):
-            node <<= 1  # the left child
-            left = self._sum[node]
-            right = (u >= left) & (self._sum[node + 1] > 0)
-            u -= left * right
-            node += right
-        return node - self.leaves
+        u = np.asarray(values, dtype=np.float64).reshape(-1)
+        cum = np.cumsum(self._sums[0])
+        u = np.minimum(u, np.nextafter(cum[-1], 0.0))
+        node = np.searchsorted(cum, u, side="right")
+        u = u - np.where(node > 0, cum[node - 1], 0.0)
+        rows = np.arange(u.size)
+        for blocks in self._sum_blocks:
+            children = blocks.take(node, axis=0)  # [B, F]
+            cum = np.add.accumulate(children, axis=1)
+            u = np.minimum(u, np.nextafter(cum[:, -1], 0.0))
+            child = (cum > u[:, None]).argmax(axis=1)  # the first to pass u
+            u -= cum[rows, child] - children[rows, child]
+            node = node * self.fanout + child
+        return node
 
     def sample(self, batch_size: int, rng: np.random.Generator) -> np.ndarray:
         r"""Stratified proportional sample of ``batch_size`` leaves.
@@ -188,22 +246,30 @@ class SumTree:
         return self.find(u)
 
     def state_dict(self) -> dict[str, Any]:
-        """Capacity and the tree arrays (shared memory, as tensors)."""
+        """Capacity, fan-out and the two flat trees (as tensors)."""
         return {
             "capacity": self.capacity,
-            "sum": torch.from_numpy(self._sum),
-            "min": torch.from_numpy(self._min),
+            "fanout": self.fanout,
+            "sum": torch.from_numpy(self._flat_sum),
+            "min": torch.from_numpy(self._flat_min),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore :meth:`state_dict` into a tree of the same capacity."""
+        """Restore :meth:`state_dict` into a tree of the same shape."""
+        saved = (int(state["capacity"]), int(state.get("fanout", 2)))
         require(
-            int(state["capacity"]) == self.capacity,
-            f"saved sum tree has capacity {state['capacity']}, this one "
-            f"{self.capacity}",
+            saved == (self.capacity, self.fanout),
+            f"saved sum tree has capacity {saved[0]} and fan-out "
+            f"{saved[1]}, this one {self.capacity} and {self.fanout}",
         )
-        for name, target in (("sum", self._sum), ("min", self._min)):
+        for name, target in (("sum", self._flat_sum), ("min", self._flat_min)):
             value = state[name]
             if isinstance(value, Tensor):
                 value = value.numpy()
-            np.copyto(target, np.asarray(value, dtype=np.float64))
+            value = np.asarray(value, dtype=np.float64)
+            require(
+                value.shape == target.shape,
+                f"saved sum tree array {name!r} has shape {value.shape}, "
+                f"expected {target.shape}: the checkpoint does not match",
+            )
+            np.copyto(target, value)

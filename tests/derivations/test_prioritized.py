@@ -174,10 +174,12 @@ def test_eq_per_priority_rejects_nan_td_errors():
 # -- sum tree ----------------------------------------------------------
 
 
-def test_eq_per_priority_sum_tree_total_and_min_after_random_updates():
+@pytest.mark.parametrize("fanout, top", [(2, 1), (3, 1), (4, 4), (32, 4096)])
+def test_eq_per_priority_sum_tree_total_and_min_after_random_updates(
+    fanout, top
+):
     rng = np.random.default_rng(0)
-    tree = SumTree(37)
-    assert tree.leaves == 64
+    tree = SumTree(37, fanout=fanout, top=top)
     naive = np.zeros(37)
     for _ in range(50):
         idx = rng.integers(0, 37, size=rng.integers(1, 12))  # duplicates
@@ -190,9 +192,33 @@ def test_eq_per_priority_sum_tree_total_and_min_after_random_updates():
         pos = naive[naive > 0]
         assert tree.min == (pos.min() if pos.size else np.inf)
         assert tree[np.arange(37)].tolist() == naive.tolist()
-        # every internal node is the sum of its children
-        s = tree._sum
-        assert np.array_equal(s[1:64], s[2:128:2] + s[3:128:2])
+        # every internal node is the sum of its `fanout` children
+        for d in range(tree.depth):
+            above, below = tree.level(d), tree.level(d + 1)
+            sums = below.reshape(-1, fanout).sum(1)  # one per node above
+            assert sums.size <= above.size < sums.size + fanout
+            assert np.array_equal(above[: sums.size], sums)
+            assert not above[sums.size :].any()  # padding stays 0
+        assert tree.level(tree.depth)[37:].sum() == 0  # padding stays 0
+    assert tree.level(0).size <= top or tree.depth == 0
+
+
+def test_eq_per_priority_sum_tree_levels_by_fanout():
+    # 1,000,000 leaves: 20 levels below the root when binary, 4 at fan-out
+    # 32; `top` cuts the levels with few nodes (the search starts there)
+    assert SumTree(1_000_000, fanout=2, top=1).depth == 20
+    assert SumTree(1_000_000, fanout=32, top=1).depth == 4
+    assert SumTree(1_000_000).depth == 2  # top level of 992 nodes
+    assert SumTree(1_000_000).level(0).size == 992
+    assert SumTree(8, fanout=2, top=1).depth == 3
+    assert SumTree(1).depth == 0 and SumTree(1).level(0).size == 1
+    with pytest.raises(RLTeachError, match="fanout"):
+        SumTree(10, fanout=1)
+    with pytest.raises(RLTeachError, match="top"):
+        SumTree(10, top=0)
+    view = SumTree(10).level(0)
+    with pytest.raises(ValueError):
+        view[0] = 1.0  # read-only
 
 
 def test_eq_per_priority_sum_tree_duplicate_index_keeps_last():
@@ -202,18 +228,18 @@ def test_eq_per_priority_sum_tree_duplicate_index_keeps_last():
     assert tree.total == 9.0 and tree.min == 2.0
 
 
-def test_eq_per_priority_sum_tree_descent_matches_naive_loop():
+@pytest.mark.parametrize("fanout, top", [(2, 1), (3, 1), (8, 8), (32, 4096)])
+def test_eq_per_priority_sum_tree_descent_matches_naive_loop(fanout, top):
     rng = np.random.default_rng(1)
-    for capacity in (1, 5, 16, 100):
-        tree = SumTree(capacity)
+    for capacity in (1, 5, 16, 100, 700):
+        tree = SumTree(capacity, fanout=fanout, top=top)
         leaves = rng.integers(0, 6, size=capacity).astype(float)
         leaves[0] = 1.0
         tree.update(np.arange(capacity), leaves)
         u = rng.random(200) * leaves.sum()
         u[:3] = [0.0, leaves.sum(), np.nextafter(leaves.sum(), 0)]
         got = tree.find(u)
-        padded = list(leaves) + [0.0] * (tree.leaves - capacity)
-        want = [naive_descent(padded, x) for x in u]
+        want = [naive_descent(list(leaves), x) for x in u]
         assert got.tolist() == want
         assert np.all(leaves[got] > 0)  # never a zero-priority leaf
         inside = u < leaves.sum()
@@ -221,6 +247,26 @@ def test_eq_per_priority_sum_tree_descent_matches_naive_loop():
         assert np.array_equal(
             got[inside], np.searchsorted(cum, u[inside], side="right")
         )
+
+
+def test_eq_per_priority_sum_tree_rounding_never_returns_a_zero_leaf():
+    # Non-dyadic priorities make the levels' sums round differently from
+    # the running sums of the descent; values at and just below the total
+    # must still land on a leaf of positive mass.
+    rng = np.random.default_rng(7)
+    for fanout in (2, 5, 32):
+        p = rng.random(3000) / 3.0
+        p[rng.random(3000) < 0.5] = 0.0
+        p[-40:] = 0.0  # trailing empty slots, as in a buffer not yet full
+        tree = SumTree(3000, fanout=fanout, top=16)
+        tree.update(np.arange(3000), p)
+        total = tree.total
+        u = np.concatenate(
+            [total - rng.random(500) * 1e-12, [total, total * (1 + 1e-15)]]
+        )
+        got = tree.find(u)
+        assert np.all(p[got] > 0)
+        assert got.max() < 3000 - 40
 
 
 def test_eq_per_priority_sum_tree_sample_is_stratified():
