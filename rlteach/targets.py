@@ -28,6 +28,7 @@ __all__ = [
     "smoothed_target_action",
     "soft_q_target",
     "soft_update",
+    "TargetPair",
     "td3_target",
     "td_target",
 ]
@@ -480,21 +481,48 @@ def soft_update(target: nn.Module, online: nn.Module, tau: float) -> None:
 
     Book: eq-polyak
     """
-    require(
-        isinstance(tau, int | float) and 0.0 < tau <= 1.0,
-        f"tau={tau!r} is outside (0, 1]; use e.g. 0.005 (tau=1 copies)",
-    )
-    if tau == 1.0:
-        hard_update(target, online)
-        return
-    pairs = _paired_tensors(target, online)
-    floats = [(t, o) for t, o in pairs if t.is_floating_point()]
-    with torch.no_grad():
-        if floats:
-            t_list, o_list = zip(*floats, strict=True)
-            torch._foreach_lerp_(list(t_list), list(o_list), tau)
-        for t, o in pairs:
-            if not t.is_floating_point():
+    TargetPair(target, online).soft_update(tau)
+
+
+class TargetPair:
+    r"""A target network and its online network, matched name by name once.
+
+    :func:`soft_update` matches the two networks' tensors by name on every
+    call; for SAC's twin critics that matching costs three times the
+    averaging itself. An agent builds the pair once, beside its target
+    network, and calls :meth:`soft_update` after each gradient step: the
+    same update, on the same tensors (loading a checkpoint copies into
+    them, so the pair stays valid).
+    """
+
+    def __init__(self, target: nn.Module, online: nn.Module) -> None:
+        self.target, self.online = target, online
+        pairs = _paired_tensors(target, online)
+        self._floats = [(t, o) for t, o in pairs if t.is_floating_point()]
+        self._others = [(t, o) for t, o in pairs if not t.is_floating_point()]
+        self._t = [t for t, _ in self._floats]
+        self._o = [o for _, o in self._floats]
+
+    def soft_update(self, tau: float) -> None:
+        r""":math:`\bar\theta \leftarrow \tau \theta + (1 - \tau)
+        \bar\theta` for every tensor (integer buffers copied)."""
+        require(
+            isinstance(tau, int | float) and 0.0 < tau <= 1.0,
+            f"tau={tau!r} is outside (0, 1]; use e.g. 0.005 (tau=1 copies)",
+        )
+        if tau == 1.0:
+            self.hard_update()
+            return
+        with torch.no_grad():
+            if self._t:
+                torch._foreach_lerp_(self._t, self._o, tau)
+            for t, o in self._others:
+                t.copy_(o)
+
+    def hard_update(self) -> None:
+        r""":math:`\bar\theta \leftarrow \theta` for every tensor."""
+        with torch.no_grad():
+            for t, o in self._floats + self._others:
                 t.copy_(o)
 
 

@@ -239,6 +239,8 @@ class DDPGAgent:
         self.critic.to(self.device)
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
+        self.actor_pair = targets.TargetPair(self.actor_target, self.actor)
+        self.critic_pair = targets.TargetPair(self.critic_target, self.critic)
         # fused=True: one kernel per Adam step (as SAC and DQN)
         self.actor_optimizer = torch.optim.Adam(
             self.actor.parameters(), lr=cfg.lr, fused=True
@@ -339,14 +341,14 @@ class DDPGAgent:
             self.critic.requires_grad_(True)
             self._actor_loss = actor_loss.detach()
             if cfg.target_update == "soft":
-                targets.soft_update(self.actor_target, self.actor, cfg.tau)
-                targets.soft_update(self.critic_target, self.critic, cfg.tau)
+                self.actor_pair.soft_update(cfg.tau)
+                self.critic_pair.soft_update(cfg.tau)
         if (
             cfg.target_update == "hard"
             and self.gradient_steps % cfg.target_update_every == 0
         ):
-            targets.hard_update(self.actor_target, self.actor)
-            targets.hard_update(self.critic_target, self.critic)
+            self.actor_pair.hard_update()
+            self.critic_pair.hard_update()
         q_mean = torch.stack([q.detach().mean() for q in qs]).mean()
         return torch.stack(
             [

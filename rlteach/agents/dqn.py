@@ -377,7 +377,8 @@ class DQNAgent:
         self.atari = len(obs_shape) == 3
         self.q_net = self._build(obs_shape)
         self.target_net = self._build(obs_shape)
-        targets.hard_update(self.target_net, self.q_net)
+        self.target_pair = targets.TargetPair(self.target_net, self.q_net)
+        self.target_pair.hard_update()
         self.target_net.requires_grad_(False)
         # fused=True: one kernel for the whole update instead of a loop of
         # small ops per parameter tensor (several times faster on CPU).
@@ -510,7 +511,7 @@ class DQNAgent:
         self.optimizer.step()
         self.gradient_steps += 1
         if cfg.target_update == "soft":
-            targets.soft_update(self.target_net, self.q_net, cfg.tau)
+            self.target_pair.soft_update(cfg.tau)
         return loss.detach(), priority, q_mean
 
     def state_dict(self) -> dict:
@@ -702,7 +703,7 @@ def train(
                 replay.update_priorities(batch.indices, priority.numpy())
             metrics.add(loss, q_mean)
         if cfg.target_update == "hard" and step % cfg.target_update_every == 0:
-            targets.hard_update(agent.target_net, agent.q_net)
+            agent.target_pair.hard_update()
 
         episode_ended = terminated or truncated
         stopping = stop_at is not None and step >= stop_at

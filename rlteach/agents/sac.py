@@ -398,6 +398,7 @@ class SACAgent:
         ).to(self.device)
         # Each critic gets its own target network: a copy of the pair.
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
+        self.critic_pair = targets.TargetPair(self.critic_target, self.critic)
         # fused=True: one kernel for the whole Adam step instead of a loop
         # of small ops per parameter tensor (benchmarks/bench_floor.py).
         self.actor_optimizer = torch.optim.Adam(
@@ -504,9 +505,9 @@ class SACAgent:
 
         self.gradient_steps += 1
         if cfg.target_update == "soft":
-            targets.soft_update(self.critic_target, self.critic, cfg.tau)
+            self.critic_pair.soft_update(cfg.tau)
         elif self.gradient_steps % cfg.target_update_every == 0:
-            targets.hard_update(self.critic_target, self.critic)
+            self.critic_pair.hard_update()
         return torch.stack(
             [
                 critic1_loss.detach(),

@@ -82,7 +82,15 @@ class NatureCNN(nn.Module):
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         r"""Map pixels [B, C, 84, 84] in [0, 255] to features [B, 3136]."""
-        return self.convs(obs.float() / 255.0)
+        device = obs.device.type
+        dtype = torch.float32
+        if torch.is_autocast_enabled(device):
+            # The convolutions would cast the scaled float32 pixels to the
+            # autocast dtype anyway; scaling in bfloat16 gives the same
+            # values bit for bit (each k / 255 rounds alike, k = 0..255)
+            # and saves two float32 passes over the batch.
+            dtype = torch.get_autocast_dtype(device)
+        return self.convs(obs.to(dtype) / 255.0)
 
 
 class MLPTorso(nn.Module):

@@ -10,6 +10,7 @@ from torch import nn
 
 from rlteach.errors import RLTeachError
 from rlteach.targets import (
+    TargetPair,
     ddpg_target,
     double_q_target,
     hard_update,
@@ -431,6 +432,29 @@ def test_eq_polyak_keeps_target_out_of_autograd():
 def test_eq_polyak_rejects_bad_tau(tau):
     with pytest.raises(RLTeachError, match="tau"):
         soft_update(nn.Linear(2, 2), nn.Linear(2, 2), tau)
+
+
+def test_eq_polyak_target_pair_equals_soft_update():
+    online = _net(0)
+    by_name, paired = _net(1), _net(1)
+    pair = TargetPair(paired, online)
+    for tau in (0.3, 0.05, 1.0, 0.5):
+        soft_update(by_name, online, tau)
+        pair.soft_update(tau)
+        for name, tensor in _tensors(by_name).items():
+            assert torch.equal(_tensors(paired)[name], tensor), (tau, name)
+        with torch.no_grad():
+            online[0].weight.add_(1.0)  # the online net keeps learning
+    # loading a checkpoint copies into the same tensors: the pair still
+    # averages the live target
+    paired.load_state_dict(_net(2).state_dict())
+    pair.soft_update(1.0)
+    for name, tensor in _tensors(online).items():
+        assert torch.equal(_tensors(paired)[name], tensor), name
+    with pytest.raises(RLTeachError, match="tau"):
+        pair.soft_update(0.0)
+    with pytest.raises(RLTeachError, match="shape"):
+        TargetPair(nn.Linear(2, 3), nn.Linear(2, 2))
 
 
 def test_eq_polyak_rejects_mismatched_networks():
