@@ -246,3 +246,25 @@ def test_stop_return_ends_the_run_at_the_first_good_evaluation(tmp_path):
     record = dqn.train(tiny(tmp_path, stop_return=1.0))
     assert record.steps == 150 and record.eval_steps == [150]
     assert (record.run_dir / "checkpoints" / "final.pt").exists()
+
+
+@pytest.mark.parametrize("max_norm", [1e-3, 0.5, 1e3])
+def test_clip_grad_norm_matches_torch_bit_for_bit(max_norm):
+    from rlteach.agents.dqn import clip_grad_norm
+
+    nets = []
+    for _ in range(2):
+        torch.manual_seed(0)
+        net = torch.nn.Sequential(torch.nn.Linear(5, 7), torch.nn.Linear(7, 3))
+        net(torch.randn(4, 5)).square().sum().backward()
+        nets.append(net)
+    ours = clip_grad_norm(nets[0].parameters(), max_norm)
+    theirs = torch.nn.utils.clip_grad_norm_(nets[1].parameters(), max_norm)
+    assert torch.equal(ours, theirs)
+    for a, b in zip(nets[0].parameters(), nets[1].parameters(), strict=True):
+        assert torch.equal(a.grad, b.grad)
+    scaled = float(theirs) > max_norm
+    after = torch.nn.utils.get_total_norm(
+        [p.grad for p in nets[0].parameters()]
+    )
+    assert (float(after) < float(theirs)) == scaled

@@ -19,7 +19,7 @@ import math
 import time
 from collections import deque
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -368,6 +368,24 @@ def linear_schedule(start: float, end: float, duration: int, t: int) -> float:
     return start + frac * (end - start)
 
 
+def clip_grad_norm(parameters: Any, max_norm: float) -> torch.Tensor:
+    r"""Scale gradients so that their global norm is at most ``max_norm``.
+
+    :func:`torch.nn.utils.clip_grad_norm_` always multiplies every
+    gradient by :math:`\min(1, c / \lVert g \rVert)`, so that a GPU never
+    waits for the norm. On a CPU reading the norm costs nothing and most
+    steps need no scaling, so the multiplication (a pass over every
+    gradient, 1 ms per Rainbow Pong update) runs only when it changes
+    something. Same result bit for bit. Returns :math:`\lVert g \rVert`.
+    """
+    params = [p for p in parameters if p.grad is not None]
+    norm = torch.nn.utils.get_total_norm([p.grad for p in params])
+    scale = max_norm / (norm + 1e-6)  # the coefficient torch computes
+    if norm.device.type != "cpu" or bool(scale < 1.0):
+        torch.nn.utils.clip_grads_with_norm_(params, max_norm, norm)
+    return norm
+
+
 class DQNAgent:
     """The networks, the optimizer and one gradient step of any variant."""
 
@@ -505,9 +523,7 @@ class DQNAgent:
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         if cfg.max_grad_norm > 0:
-            torch.nn.utils.clip_grad_norm_(
-                self.q_net.parameters(), cfg.max_grad_norm
-            )
+            clip_grad_norm(self.q_net.parameters(), cfg.max_grad_norm)
         self.optimizer.step()
         self.gradient_steps += 1
         if cfg.target_update == "soft":
