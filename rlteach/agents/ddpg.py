@@ -34,6 +34,7 @@ import torch
 
 from rlteach import losses, targets
 from rlteach.agents.sac import (
+    OffPolicyConfig,
     action_bounds,
     config_from_checkpoint,
     config_from_preset,
@@ -42,7 +43,6 @@ from rlteach.agents.sac import (
     make_env_pair,
     resolve_device,
     train_loop,
-    validate_common,
 )
 from rlteach.errors import RLTeachError, require
 from rlteach.nets.critics import DeterministicActor, QCritic, TwinQ
@@ -58,24 +58,19 @@ ALGOS = ("ddpg", "td3")
 
 
 @dataclasses.dataclass
-class DDPGConfig:
+class DDPGConfig(OffPolicyConfig):
     """Everything that defines a DDPG or TD3 run.
 
-    Defaults are the seed's DDPG (4.2.1: SAC's hyperparameters without the
-    temperature) plus TD3's published smoothing and delay values, used
-    only when ``algo="td3"``. ``DDPG_PRESETS`` names the settings;
+    The shared fields are :class:`~rlteach.agents.sac.OffPolicyConfig`'s;
+    their defaults are the seed's DDPG (4.2.1: SAC's hyperparameters
+    without the temperature). The fields below add the algorithm, the
+    exploration noise and TD3's published smoothing and delay values,
+    used only when ``algo="td3"``. ``DDPG_PRESETS`` names the settings;
     :func:`make_config` builds one with overrides.
     """
 
-    env_id: str = "Hopper-v5"
-    """Gymnasium id with a bounded Box action space."""
-    seed: int = 0
-    """Seeds the networks, exploration noise, replay sampling and resets."""
-    total_steps: int = 1_000_000
-    """Environment steps."""
     algo: Literal["ddpg", "td3"] = "ddpg"
     """'ddpg': one critic, no smoothing, no delay; 'td3': all three fixes."""
-
     exploration_noise: float = 0.1
     """Std of the Gaussian noise added to the actor's [-1, 1] action."""
     policy_noise: float = 0.2
@@ -84,67 +79,6 @@ class DDPGConfig:
     """TD3: bound on each component of the smoothing noise."""
     policy_delay: int = 2
     """TD3: critic steps per actor (and target) step."""
-
-    gamma: float = 0.99
-    """Discount factor."""
-    lr: float = 3e-4
-    """Adam learning rate of the actor and the critic(s)."""
-    batch_size: int = 32
-    """Transitions per gradient step."""
-    buffer_size: int = 1_000_000
-    """Replay capacity in transitions."""
-    learning_starts: int = 10_000
-    """No gradient steps, and uniform random actions, before this step."""
-    train_freq: int = 1
-    """Env steps between training rounds."""
-    gradient_steps: int = 1
-    """Gradient steps per training round."""
-
-    target_update: Literal["soft", "hard"] = "soft"
-    """'soft': Polyak averaging with ``tau`` at every actor step; 'hard':
-    copy every ``target_update_every`` gradient steps."""
-    tau: float = 0.005
-    """Polyak coefficient of soft target updates."""
-    target_update_every: int = 1_000
-    """Gradient steps between hard target updates."""
-
-    noisy: bool = False
-    """NoisyLinear layers in the actor and the critic(s)."""
-    sigma0: float = 0.5
-    """Initial noise scale of NoisyLinear layers."""
-    n_step: int = 1
-    """Length of the (uncorrected) multi-step return."""
-
-    hidden: tuple[int, ...] = (256, 256)
-    """Hidden layers of the actor and of each critic."""
-    max_episode_steps: int | None = None
-    """Time limit of the env (None: its registered default)."""
-
-    eval_every_episodes: int = 10
-    """Training episodes between evaluations (the seed's protocol)."""
-    eval_episodes: int = 10
-    """Episodes per evaluation, without exploration noise."""
-    eval_max_steps: int | None = None
-    """Cap on steps per evaluation episode (None: play it out)."""
-    stop_return: float | None = None
-    """End the run at the first evaluation whose mean return reaches this
-    (None: always run ``total_steps``)."""
-
-    device: str = "cpu"
-    """Torch device of the networks: "cpu", "cuda" or "auto"."""
-    run_dir: str | None = None
-    """Where the run folder goes (default: runs/<algo>-<env>-s<seed>)."""
-    checkpoint_every: int = 50_000
-    """Save checkpoints/last.pt at the first episode end after every
-    multiple of this many steps, and at the end."""
-    save_replay: bool = False
-    """Include the replay buffer in checkpoints (exact resume; large)."""
-    tensorboard: bool = False
-    """Also write TensorBoard events under the run folder."""
-    progress: bool = True
-    """Show a progress bar."""
-    threads: int | None = None
-    """torch.set_num_threads (None leaves torch's default)."""
 
     def validate(self) -> DDPGConfig:
         """Refuse bad values with a message naming the field."""
@@ -159,7 +93,7 @@ class DDPGConfig:
             self.policy_delay >= 1,
             f"policy_delay must be >= 1, got {self.policy_delay}",
         )
-        validate_common(self)
+        self.validate_common()
         return self
 
     def default_run_dir(self) -> Path:

@@ -88,12 +88,12 @@ BASE_LOG_FIELDS = [
 
 
 @dataclasses.dataclass
-class SACConfig:
-    """Everything that defines a SAC run. Defaults are the seed's (4.2.1).
+class OffPolicyConfig:
+    """The fields SAC, DDPG and TD3 share: the task, the off-policy loop,
+    the target networks, the seed's options, evaluation and the run folder.
 
-    ``SAC_PRESETS`` names the seed's setting, the common batch-256
-    setting and a fast Pendulum setting for the book;
-    :func:`make_config` builds one with overrides.
+    :class:`SACConfig` and :class:`~rlteach.agents.ddpg.DDPGConfig` add
+    their own algorithm's fields after these.
     """
 
     env_id: str = "Hopper-v5"
@@ -102,23 +102,15 @@ class SACConfig:
     ``InvertedPendulum-v5``). The seed used the ``-v2`` MuJoCo tasks, which
     need the retired mujoco-py; ``-v5`` is their maintained successor."""
     seed: int = 0
-    """Seeds the networks, the policy's noise, replay sampling and resets."""
+    """Seeds the networks, the exploration noise, replay sampling and
+    resets."""
     total_steps: int = 1_000_000
     """Environment steps."""
-
-    alpha: float | Literal["auto"] = 0.2
-    """Temperature: a float > 0 keeps it fixed (the seed's 0.2); "auto"
-    learns it by the dual objective (the seed's 3.5.1)."""
-    alpha_init: float = 1.0
-    """Initial temperature when ``alpha="auto"``."""
-    target_entropy: float | None = None
-    """Entropy target of the learned temperature (None: -|A|, the seed's
-    "-1 per action dimension")."""
 
     gamma: float = 0.99
     """Discount factor."""
     lr: float = 3e-4
-    """Adam learning rate of the critics, the policy and the temperature."""
+    """Adam learning rate of every network (and of SAC's temperature)."""
     batch_size: int = 32
     """Transitions per gradient step (the seed's 32; most papers use 256)."""
     buffer_size: int = 1_000_000
@@ -131,15 +123,16 @@ class SACConfig:
     """Gradient steps per training round."""
 
     target_update: Literal["soft", "hard"] = "soft"
-    """'soft': Polyak averaging with ``tau`` after every gradient step;
-    'hard': copy every ``target_update_every`` gradient steps (5.3)."""
+    """'soft': Polyak averaging with ``tau`` after every actor step (every
+    gradient step but under TD3's delay); 'hard': copy every
+    ``target_update_every`` gradient steps (the seed's 5.3)."""
     tau: float = 0.005
     """Polyak coefficient of soft target updates."""
     target_update_every: int = 1_000
     """Gradient steps between hard target updates."""
 
     noisy: bool = False
-    """NoisyLinear layers in the policy and the critics (the seed's 3.5.3);
+    """NoisyLinear layers in the actor and the critics (the seed's 3.5.3);
     their noise is redrawn every gradient step."""
     sigma0: float = 0.5
     """Initial noise scale of NoisyLinear layers."""
@@ -147,16 +140,15 @@ class SACConfig:
     """Length of the (naive, uncorrected) multi-step return."""
 
     hidden: tuple[int, ...] = (256, 256)
-    """Hidden layers of the policy and of each critic."""
-    log_std_bounds: tuple[float, float] = (-20.0, 2.0)
-    """Clamp of the policy's log standard deviation."""
+    """Hidden layers of the actor and of each critic."""
     max_episode_steps: int | None = None
     """Time limit of the env (None: its registered default)."""
 
     eval_every_episodes: int = 10
     """Training episodes between evaluations (the seed's protocol)."""
     eval_episodes: int = 10
-    """Episodes per evaluation, with the deterministic (mean) action."""
+    """Episodes per evaluation, acting without exploration (SAC: the
+    mean action)."""
     eval_max_steps: int | None = None
     """Cap on steps per evaluation episode (None: play it out)."""
     stop_return: float | None = None
@@ -166,7 +158,7 @@ class SACConfig:
     device: str = "cpu"
     """Torch device of the networks: "cpu", "cuda" or "auto"."""
     run_dir: str | None = None
-    """Where the run folder goes (default: runs/sac-<env>-s<seed>)."""
+    """Where the run folder goes (default: runs/<algo>-<env>-s<seed>)."""
     checkpoint_every: int = 50_000
     """Save checkpoints/last.pt at the first episode end after every
     multiple of this many steps, and at the end."""
@@ -178,6 +170,91 @@ class SACConfig:
     """Show a progress bar."""
     threads: int | None = None
     """torch.set_num_threads (None leaves torch's default)."""
+
+    def validate_common(self) -> None:
+        """Refuse bad values of the shared fields, naming the field."""
+        require(self.total_steps >= 1, "total_steps must be >= 1")
+        require(
+            0.0 <= self.gamma <= 1.0,
+            f"gamma must be in [0, 1], got {self.gamma}",
+        )
+        require(self.lr > 0, f"lr must be > 0, got {self.lr}")
+        require(
+            self.batch_size >= 1,
+            f"batch_size must be >= 1, got {self.batch_size}",
+        )
+        require(
+            self.buffer_size >= self.batch_size,
+            f"batch_size ({self.batch_size}) must not exceed buffer_size "
+            f"({self.buffer_size})",
+        )
+        require(
+            self.learning_starts >= 0,
+            f"learning_starts must be >= 0, got {self.learning_starts}",
+        )
+        require(self.train_freq >= 1, "train_freq must be >= 1")
+        require(self.gradient_steps >= 1, "gradient_steps must be >= 1")
+        require(
+            self.target_update in ("soft", "hard"),
+            "target_update must be 'soft' or 'hard', got "
+            f"{self.target_update!r}",
+        )
+        require(
+            0.0 < self.tau <= 1.0,
+            f"tau must be in (0, 1], got {self.tau} (0.005 is usual; 1 "
+            "copies)",
+        )
+        require(
+            self.target_update_every >= 1,
+            "target_update_every must be >= 1, got "
+            f"{self.target_update_every}",
+        )
+        require(self.n_step >= 1, f"n_step must be >= 1, got {self.n_step}")
+        require(self.sigma0 >= 0, f"sigma0 must be >= 0, got {self.sigma0}")
+        require(
+            len(self.hidden) >= 1 and all(h >= 1 for h in self.hidden),
+            f"hidden must be a non-empty tuple of positive widths, got "
+            f"{self.hidden}",
+        )
+        require(
+            self.eval_every_episodes >= 1,
+            "eval_every_episodes must be >= 1, got "
+            f"{self.eval_every_episodes}",
+        )
+        require(self.eval_episodes >= 0, "eval_episodes must be >= 0")
+        require(self.checkpoint_every >= 1, "checkpoint_every must be >= 1")
+        require(
+            self.stop_return is None or math.isfinite(self.stop_return),
+            "stop_return must be a finite float or None, got "
+            f"{self.stop_return}",
+        )
+        require(
+            self.device in ("cpu", "cuda", "auto")
+            or self.device.startswith("cuda:"),
+            f"device must be 'cpu', 'cuda' or 'auto', got {self.device!r}",
+        )
+
+
+@dataclasses.dataclass
+class SACConfig(OffPolicyConfig):
+    """Everything that defines a SAC run. Defaults are the seed's (4.2.1).
+
+    The shared fields are :class:`OffPolicyConfig`'s; SAC adds its
+    temperature and the policy's log-std clamp. ``SAC_PRESETS`` names the
+    seed's setting, the common batch-256 setting and a fast Pendulum
+    setting for the book; :func:`make_config` builds one with overrides.
+    """
+
+    alpha: float | Literal["auto"] = 0.2
+    """Temperature: a float > 0 keeps it fixed (the seed's 0.2); "auto"
+    learns it by the dual objective (the seed's 3.5.1)."""
+    alpha_init: float = 1.0
+    """Initial temperature when ``alpha="auto"``."""
+    target_entropy: float | None = None
+    """Entropy target of the learned temperature (None: -|A|, the seed's
+    "-1 per action dimension")."""
+    log_std_bounds: tuple[float, float] = (-20.0, 2.0)
+    """Clamp of the policy's log standard deviation."""
 
     def validate(self) -> SACConfig:
         """Refuse bad values with a message naming the field."""
@@ -206,68 +283,11 @@ class SACConfig:
             f"log_std_bounds must be (low, high) with low < high, got "
             f"{self.log_std_bounds}",
         )
-        validate_common(self)
+        self.validate_common()
         return self
 
     def default_run_dir(self) -> Path:
         return default_run_dir(ALGO, self)
-
-
-def validate_common(cfg: Any) -> None:
-    """Checks shared by the SAC and DDPG/TD3 configs (field names match)."""
-    require(cfg.total_steps >= 1, "total_steps must be >= 1")
-    require(
-        0.0 <= cfg.gamma <= 1.0, f"gamma must be in [0, 1], got {cfg.gamma}"
-    )
-    require(cfg.lr > 0, f"lr must be > 0, got {cfg.lr}")
-    require(
-        cfg.batch_size >= 1, f"batch_size must be >= 1, got {cfg.batch_size}"
-    )
-    require(
-        cfg.buffer_size >= cfg.batch_size,
-        f"batch_size ({cfg.batch_size}) must not exceed buffer_size "
-        f"({cfg.buffer_size})",
-    )
-    require(
-        cfg.learning_starts >= 0,
-        f"learning_starts must be >= 0, got {cfg.learning_starts}",
-    )
-    require(cfg.train_freq >= 1, "train_freq must be >= 1")
-    require(cfg.gradient_steps >= 1, "gradient_steps must be >= 1")
-    require(
-        cfg.target_update in ("soft", "hard"),
-        f"target_update must be 'soft' or 'hard', got {cfg.target_update!r}",
-    )
-    require(
-        0.0 < cfg.tau <= 1.0,
-        f"tau must be in (0, 1], got {cfg.tau} (0.005 is usual; 1 copies)",
-    )
-    require(
-        cfg.target_update_every >= 1,
-        f"target_update_every must be >= 1, got {cfg.target_update_every}",
-    )
-    require(cfg.n_step >= 1, f"n_step must be >= 1, got {cfg.n_step}")
-    require(cfg.sigma0 >= 0, f"sigma0 must be >= 0, got {cfg.sigma0}")
-    require(
-        len(cfg.hidden) >= 1 and all(h >= 1 for h in cfg.hidden),
-        f"hidden must be a non-empty tuple of positive widths, got "
-        f"{cfg.hidden}",
-    )
-    require(
-        cfg.eval_every_episodes >= 1,
-        f"eval_every_episodes must be >= 1, got {cfg.eval_every_episodes}",
-    )
-    require(cfg.eval_episodes >= 0, "eval_episodes must be >= 0")
-    require(cfg.checkpoint_every >= 1, "checkpoint_every must be >= 1")
-    require(
-        cfg.stop_return is None or math.isfinite(cfg.stop_return),
-        f"stop_return must be a finite float or None, got {cfg.stop_return}",
-    )
-    require(
-        cfg.device in ("cpu", "cuda", "auto")
-        or cfg.device.startswith("cuda:"),
-        f"device must be 'cpu', 'cuda' or 'auto', got {cfg.device!r}",
-    )
 
 
 def default_run_dir(algo: str, cfg: Any) -> Path:
