@@ -9,44 +9,15 @@ import pytest
 import torch
 
 from rlteach import RLTeachError
-from rlteach.agents import ddpg, load_agent, sac
+from rlteach.agents import ddpg, load_agent
 from rlteach.nets.critics import QCritic, TwinQ
 from rlteach.training.run import read_log
+from tests import continuous
+from tests.continuous import filled_replay, params
 
 
-def tiny(tmp_path, **overrides) -> ddpg.DDPGConfig:
-    """A Pendulum config that trains a few hundred steps in seconds."""
-    values = dict(
-        total_steps=300,
-        learning_starts=100,
-        batch_size=16,
-        buffer_size=1_000,
-        hidden=(32, 32),
-        max_episode_steps=50,
-        eval_every_episodes=2,
-        eval_episodes=1,
-        progress=False,
-        threads=1,
-        run_dir=str(tmp_path / "run"),
-    )
-    values.update(overrides)
-    return ddpg.make_config("pendulum", **values)
-
-
-def filled_replay(cfg, n=200, seed=0):
-    rng = np.random.default_rng(seed)
-    replay = sac.make_replay(cfg, 3, 1)
-    obs = rng.normal(size=3).astype(np.float32)
-    for i in range(n):
-        nxt = rng.normal(size=3).astype(np.float32)
-        act = rng.uniform(-1, 1, 1).astype(np.float32)
-        replay.add(obs, act, float(rng.normal()), nxt, False, i % 50 == 49)
-        obs = nxt
-    return replay
-
-
-def params(module):
-    return [p.detach().clone() for p in module.parameters()]
+def tiny(tmp_path, **overrides):
+    return continuous.tiny(ddpg, tmp_path, **overrides)
 
 
 def same(a, b):
