@@ -180,3 +180,35 @@ def test_qnetwork_seed_architecture():
 def test_qnetwork_bad_torso():
     with pytest.raises(RLTeachError, match="out_features"):
         QNetwork(nn.ReLU(), 2)
+
+
+def test_sample_action_is_forwards_action_without_log_prob():
+    from rlteach.nets.gaussian import SquashedGaussianPolicy
+
+    torch.manual_seed(0)
+    policy = SquashedGaussianPolicy(5, 3, (16, 16))
+    obs = torch.randn(7, 5)
+    for deterministic in (False, True):
+        torch.manual_seed(1)
+        action, _ = policy(obs, deterministic=deterministic)
+        torch.manual_seed(1)
+        assert torch.equal(policy.sample_action(obs, deterministic), action)
+    torch.manual_seed(2)
+    a = policy.sample_action(obs)
+    assert not torch.equal(a, policy.sample_action(obs))  # fresh noise
+
+
+def test_training_mode_switches_and_restores():
+    from rlteach.nets.noisy import NoisyLinear, training_mode
+
+    net = torch.nn.Sequential(NoisyLinear(3, 4), torch.nn.ReLU())
+    x = torch.randn(2, 3)
+    with training_mode(net, False):
+        assert not net.training and not net[0].training
+        assert torch.equal(net(x), net(x))  # mean weights, no noise
+    assert net.training and net[0].training
+    net.eval()
+    with pytest.raises(ValueError), training_mode(net, True):
+        assert net.training
+        raise ValueError  # restored on the way out of an error too
+    assert not net.training and not net[0].training

@@ -46,6 +46,7 @@ from rlteach.agents.sac import (
 )
 from rlteach.errors import RLTeachError, require
 from rlteach.nets.critics import DeterministicActor, QCritic, TwinQ
+from rlteach.nets.noisy import training_mode
 from rlteach.training.checkpoint import (
     generator_state,
     load_checkpoint,
@@ -199,11 +200,9 @@ class DDPGAgent:
     def policy_action(self, obs: np.ndarray, explore: bool) -> np.ndarray:
         r"""An action in [-1, 1]^D: :math:`\mu(s)`, plus clipped Gaussian
         noise when exploring (mean NoisyLinear weights when not)."""
-        self.actor.train(explore)
-        with torch.inference_mode():
+        with training_mode(self.actor, explore), torch.inference_mode():
             o = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
             action = self.actor(o.unsqueeze(0))[0].cpu().numpy()
-        self.actor.train(True)
         if explore and self.cfg.exploration_noise > 0:
             noise = self.rng.normal(
                 0.0, self.cfg.exploration_noise, self.act_dim

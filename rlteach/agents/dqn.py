@@ -28,6 +28,7 @@ import torch.nn.functional as F
 from rlteach import distributional, losses, targets
 from rlteach.envs.make import check_discrete, is_atari, make_env
 from rlteach.errors import RLTeachError, require
+from rlteach.nets.noisy import training_mode
 from rlteach.nets.qnet import QNetwork, amx_available
 from rlteach.nets.torsos import MLPTorso, NatureCNN
 from rlteach.replay.frames import FrameReplay
@@ -443,11 +444,8 @@ class DQNAgent:
 
     def q_values(self, obs: np.ndarray) -> np.ndarray:
         """Greedy-mode Q values [A] for one observation (for rendering)."""
-        was_training = self.q_net.training
-        self.q_net.eval()
-        with torch.inference_mode():
+        with training_mode(self.q_net, False), torch.inference_mode():
             q = self.expected_q(self.q_net, self._obs_tensor(obs))[0]
-        self.q_net.train(was_training)
         return q.numpy()
 
     def epsilon(self, step: int) -> float:
@@ -467,10 +465,8 @@ class DQNAgent:
         with mean weights otherwise."""
         if explore and epsilon > 0 and self.rng.random() < epsilon:
             return int(self.rng.integers(self.n_actions))
-        self.q_net.train(explore)
-        with torch.inference_mode():
+        with training_mode(self.q_net, explore), torch.inference_mode():
             q = self.expected_q(self.q_net, self._obs_tensor(obs))
-        self.q_net.train(True)
         return int(q.argmax(dim=1)[0])
 
     def update(self, batch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

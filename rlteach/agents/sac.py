@@ -49,6 +49,7 @@ from rlteach.envs.make import check_box, make_env
 from rlteach.errors import RLTeachError, require
 from rlteach.nets.critics import TwinQ
 from rlteach.nets.gaussian import SquashedGaussianPolicy, scale_action
+from rlteach.nets.noisy import training_mode
 from rlteach.replay.uniform import UniformReplay
 from rlteach.training.checkpoint import (
     generator_state,
@@ -456,11 +457,9 @@ class SACAgent:
     def policy_action(self, obs: np.ndarray, explore: bool) -> np.ndarray:
         """An action in [-1, 1]^D: sampled when exploring, tanh(mu) (with
         mean NoisyLinear weights) otherwise."""
-        self.policy.train(explore)
-        with torch.inference_mode():
+        with training_mode(self.policy, explore), torch.inference_mode():
             o = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
-            action, _ = self.policy(o.unsqueeze(0), deterministic=not explore)
-        self.policy.train(True)
+            action = self.policy.sample_action(o.unsqueeze(0), not explore)
         return action[0].cpu().numpy()
 
     def to_env(self, action: np.ndarray) -> np.ndarray:
