@@ -199,7 +199,7 @@ def test_sample_action_is_forwards_action_without_log_prob():
 
 
 def test_training_mode_switches_and_restores():
-    from rlteach.nets.noisy import NoisyLinear, training_mode
+    from rlteach.nets.modes import training_mode
 
     net = torch.nn.Sequential(NoisyLinear(3, 4), torch.nn.ReLU())
     x = torch.randn(2, 3)
@@ -212,3 +212,16 @@ def test_training_mode_switches_and_restores():
         assert net.training
         raise ValueError  # restored on the way out of an error too
     assert not net.training and not net[0].training
+
+
+def test_frozen_blocks_parameter_gradients_but_not_input_gradients():
+    from rlteach.nets.modes import frozen
+
+    critic = torch.nn.Linear(3, 1)
+    action = torch.randn(4, 3, requires_grad=True)
+    with frozen(list(critic.parameters())):
+        critic(action).sum().backward()
+        assert not critic.weight.requires_grad
+    assert critic.weight.grad is None and critic.bias.grad is None
+    assert action.grad is not None and action.grad.abs().sum() > 0
+    assert all(p.requires_grad for p in critic.parameters())

@@ -46,7 +46,7 @@ from rlteach.agents.sac import (
 )
 from rlteach.errors import RLTeachError, require
 from rlteach.nets.critics import DeterministicActor, QCritic, TwinQ
-from rlteach.nets.noisy import training_mode
+from rlteach.nets.modes import frozen, training_mode
 from rlteach.training.checkpoint import (
     generator_state,
     load_checkpoint,
@@ -176,6 +176,7 @@ class DDPGAgent:
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.actor_pair = targets.TargetPair(self.actor_target, self.actor)
         self.critic_pair = targets.TargetPair(self.critic_target, self.critic)
+        self.critic_params = list(self.critic.parameters())
         # fused=True: one kernel per Adam step (as SAC and DQN)
         self.actor_optimizer = torch.optim.Adam(
             self.actor.parameters(), lr=cfg.lr, fused=True
@@ -265,13 +266,12 @@ class DDPGAgent:
         delay = cfg.policy_delay if self.td3 else 1
         if self.gradient_steps % delay == 0:
             # TD3 follows the first critic only, as in its paper.
-            self.critic.requires_grad_(False)
-            q_pi = self.q_values(b.obs, self.actor(b.obs))[0]
-            actor_loss = losses.ddpg_actor_loss(q_pi)
-            self.actor_optimizer.zero_grad(set_to_none=True)
-            actor_loss.backward()
+            with frozen(self.critic_params):
+                q_pi = self.q_values(b.obs, self.actor(b.obs))[0]
+                actor_loss = losses.ddpg_actor_loss(q_pi)
+                self.actor_optimizer.zero_grad(set_to_none=True)
+                actor_loss.backward()
             self.actor_optimizer.step()
-            self.critic.requires_grad_(True)
             self._actor_loss = actor_loss.detach()
             if cfg.target_update == "soft":
                 self.actor_pair.soft_update(cfg.tau)

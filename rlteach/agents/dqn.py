@@ -28,7 +28,7 @@ import torch.nn.functional as F
 from rlteach import distributional, losses, targets
 from rlteach.envs.make import check_discrete, is_atari, make_env
 from rlteach.errors import RLTeachError, require
-from rlteach.nets.noisy import training_mode
+from rlteach.nets.modes import training_mode
 from rlteach.nets.qnet import QNetwork, amx_available
 from rlteach.nets.torsos import MLPTorso, NatureCNN
 from rlteach.replay.frames import FrameReplay

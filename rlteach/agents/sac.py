@@ -49,7 +49,7 @@ from rlteach.envs.make import check_box, make_env
 from rlteach.errors import RLTeachError, require
 from rlteach.nets.critics import TwinQ
 from rlteach.nets.gaussian import SquashedGaussianPolicy, scale_action
-from rlteach.nets.noisy import training_mode
+from rlteach.nets.modes import frozen, training_mode
 from rlteach.replay.uniform import UniformReplay
 from rlteach.training.checkpoint import (
     generator_state,
@@ -420,6 +420,7 @@ class SACAgent:
         # Each critic gets its own target network: a copy of the pair.
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.critic_pair = targets.TargetPair(self.critic_target, self.critic)
+        self.critic_params = list(self.critic.parameters())
         # fused=True: one kernel for the whole Adam step instead of a loop
         # of small ops per parameter tensor (benchmarks/bench_floor.py).
         self.actor_optimizer = torch.optim.Adam(
@@ -501,14 +502,13 @@ class SACAgent:
         self.critic_optimizer.step()
 
         # Policy: reparameterised actions against the (frozen) critics.
-        self.critic.requires_grad_(False)
-        action, log_pi = self.policy(b.obs)
-        pi_q1, pi_q2 = self.critic(b.obs, action)
-        actor_loss = losses.sac_actor_loss(log_pi, pi_q1, pi_q2, alpha)
-        self.actor_optimizer.zero_grad(set_to_none=True)
-        actor_loss.backward()
+        with frozen(self.critic_params):
+            action, log_pi = self.policy(b.obs)
+            pi_q1, pi_q2 = self.critic(b.obs, action)
+            actor_loss = losses.sac_actor_loss(log_pi, pi_q1, pi_q2, alpha)
+            self.actor_optimizer.zero_grad(set_to_none=True)
+            actor_loss.backward()
         self.actor_optimizer.step()
-        self.critic.requires_grad_(True)
 
         # Temperature: the dual step towards the target entropy.
         log_pi = log_pi.detach()

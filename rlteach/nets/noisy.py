@@ -7,8 +7,6 @@ fully connected layers: the network learns how much noise each weight keeps.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
-from contextlib import contextmanager
 from functools import partial
 
 import torch
@@ -192,22 +190,3 @@ def linear_layer(noisy: bool, sigma0: float):
     if noisy:
         return partial(NoisyLinear, sigma0=sigma0)
     return nn.Linear
-
-
-@contextmanager
-def training_mode(module: nn.Module, mode: bool) -> Iterator[nn.Module]:
-    """Run a block with ``module.train(mode)``, then restore its mode.
-
-    NoisyLinear layers act on their noise only in training mode, so acting
-    greedily means evaluation mode. ``train()`` walks every submodule (some
-    15 us for a policy, a fifth of acting on one observation), so the mode
-    is switched only when it differs.
-    """
-    previous = module.training
-    if previous != mode:
-        module.train(mode)
-    try:
-        yield module
-    finally:
-        if previous != mode:
-            module.train(previous)
