@@ -70,7 +70,7 @@ SIZES = {
         compile=True,
     ),
 }
-REPEATS = {"tiny": 1, "quick": 2, "full": 3}
+REPEATS = {"tiny": 1, "quick": 2, "full": 5}
 
 
 # -- loop parts --------------------------------------------------------------

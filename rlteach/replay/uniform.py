@@ -195,6 +195,8 @@ class UniformReplay(RingReplay):
         idx = check_indices(indices, self.capacity)
         if self._size == 0:
             return np.zeros(idx.shape, np.bool_)
+        if self.n_step == 1:  # a one-step window is always final
+            return idx < self._size
         return (idx < self._size) & self._window(idx).complete
 
     def gather(self, indices: Any) -> Batch:
