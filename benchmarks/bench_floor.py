@@ -456,7 +456,6 @@ def run(size: str = "full", repeats: int | None = None, threads: int = 1):
         "twin critics as one baddbmm network": timed(
             copy_setup(sac, batched_twin).update, calls
         ),
-        "2 threads": timed(base.update, calls, n_threads=2),
     }
     if cfg["compile"]:
         comp = copy_setup(sac, compiled)
@@ -471,7 +470,6 @@ def run(size: str = "full", repeats: int | None = None, threads: int = 1):
         baselines={
             "fused Adam (kept)": "for-loop Adam",
             "twin critics as one baddbmm network": "fused Adam (kept)",
-            "2 threads": "fused Adam (kept)",
             "torch.compile of the networks": "fused Adam (kept)",
         },
         rounds=rounds,
@@ -508,6 +506,7 @@ def run(size: str = "full", repeats: int | None = None, threads: int = 1):
     )
 
     bf16_rows = []
+    pong = None  # the nature DQN setup as kept (variants start with nature)
     for v in cfg["variants"]:
         setup = setups[f"dqn-{v}"]
         # built apart: a float32 CNN keeps the default memory layout
@@ -527,11 +526,6 @@ def run(size: str = "full", repeats: int | None = None, threads: int = 1):
             "bf16 CNN, float32 head": "float32",
             "bf16 whole update": "float32",
         }
-        if v == "nature":
-            cases["bf16 CNN, 2 threads"] = timed(
-                bf16.update, dqn_calls, n_threads=2
-            )
-            against["bf16 CNN, 2 threads"] = "bf16 CNN, float32 head"
         opt_rows += compare(
             f"DQN {v} update, Pong (batch 32)",
             cases,
@@ -540,8 +534,31 @@ def run(size: str = "full", repeats: int | None = None, threads: int = 1):
             kept={"bf16 CNN, float32 head"} if amx else {"float32"},
         )
         bf16_rows.append({"variant": v, **bf16_error(fp32)})
+        kept_setup = bf16 if amx else fp32
+        if v == "nature":  # kept for the threads comparison below
+            pong = kept_setup
         for extra in (fp32, bf16):
-            extra.env.close()
+            if extra is not pong:
+                extra.env.close()
+
+    # Threads last, in their own groups: after a two-thread call the
+    # OpenMP workers keep spinning for a while, which slowed whatever
+    # single-thread case ran next in the same rotation.
+    for title, setup, n in (
+        ("SAC update (batch 32)", base, calls),
+        ("DQN nature update, Pong (batch 32, as kept)", pong, dqn_calls),
+    ):
+        opt_rows += compare(
+            title,
+            {
+                "1 thread": timed(setup.update, n),
+                "2 threads": timed(setup.update, n, n_threads=2),
+            },
+            baselines={"2 threads": "1 thread"},
+            rounds=rounds,
+            kept={"1 thread"},
+        )
+    pong.env.close()
 
     common.print_table(
         f"Optimisations, alternating in one run (ms, medians of {rounds}; "
