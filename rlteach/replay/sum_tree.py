@@ -198,13 +198,12 @@ class SumTree:
         :math:`\sum_{j<i} p_j \le u < \sum_{j \le i} p_j`, all descents of
         the batch together. A binary search in the running sum of the top
         level (the first with at most ``top`` nodes) picks the node each
-        descent starts from. Below,
-        each step reads the :math:`F` children of every current node, and
-        the child is the first whose running sum passes :math:`u`;
-        :math:`u` loses the mass of the children skipped. A value at or
-        (by rounding) above a node's mass is pulled just below it, so a
-        descent never enters a subtree of zero mass and a zero-priority
-        leaf is never returned.
+        descent starts from. Below, each step reads the :math:`F` children
+        of every current node, and the child is the first whose running
+        sum passes :math:`u`; :math:`u` loses the mass of the children
+        skipped. A value at or (by rounding) above a node's mass is pulled
+        just below it, so a descent never enters a subtree of zero mass and
+        a zero-priority leaf is never returned.
         """
         u = np.asarray(values, dtype=np.float64).reshape(-1)
         cum = np.cumsum(self._sums[0])
