@@ -49,6 +49,7 @@ from rlteach.training.run import (
     CSVLogger,
     RunDir,
     RunRecord,
+    check_run_fields,
     config_to_dict,
     episode_seed,
     tensorboard_writer,
@@ -191,38 +192,10 @@ class DQNConfig:
 
     def validate(self) -> DQNConfig:
         """Refuse bad values with a message naming the field."""
-        require(self.total_steps >= 1, "total_steps must be >= 1")
-        require(self.n_step >= 1, f"n_step must be >= 1, got {self.n_step}")
-        require(
-            0.0 <= self.gamma <= 1.0,
-            f"gamma must be in [0, 1], got {self.gamma}",
-        )
-        require(self.lr > 0, f"lr must be > 0, got {self.lr}")
-        require(
-            self.batch_size >= 1,
-            f"batch_size must be >= 1, got {self.batch_size}",
-        )
-        require(
-            self.buffer_size >= self.batch_size,
-            f"batch_size ({self.batch_size}) must not exceed buffer_size "
-            f"({self.buffer_size})",
-        )
-        require(self.train_freq >= 1, "train_freq must be >= 1")
-        require(self.learning_starts >= 0, "learning_starts must be >= 0")
+        check_run_fields(self)
         require(
             self.loss in ("huber", "mse"),
             f"loss must be 'huber' or 'mse', got {self.loss!r}",
-        )
-        require(
-            self.target_update in ("hard", "soft"),
-            f"target_update must be 'hard' or 'soft', got "
-            f"{self.target_update!r}",
-        )
-        require(
-            self.target_update_every >= 1, "target_update_every must be >= 1"
-        )
-        require(
-            0.0 < self.tau <= 1.0, f"tau must be in (0, 1], got {self.tau}"
         )
         if self.distributional:
             require(
@@ -244,18 +217,11 @@ class DQNConfig:
             and 0.0 <= self.per_beta_end <= 1.0,
             "per_beta_start and per_beta_end must be in [0, 1]",
         )
-        require(self.sigma0 >= 0, "sigma0 must be >= 0")
         require(
             self.conv_init in ("uniform", "normal"),
             f"conv_init must be 'uniform' or 'normal', got {self.conv_init!r}",
         )
         require(self.eval_every >= 1, "eval_every must be >= 1")
-        require(self.eval_episodes >= 0, "eval_episodes must be >= 0")
-        require(self.checkpoint_every >= 1, "checkpoint_every must be >= 1")
-        require(
-            self.stop_return is None or math.isfinite(self.stop_return),
-            f"stop_return must be a finite number, got {self.stop_return}",
-        )
         return self
 
     def variant_tag(self) -> str:

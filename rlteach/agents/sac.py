@@ -66,6 +66,7 @@ from rlteach.training.run import (
     CSVLogger,
     RunDir,
     RunRecord,
+    check_run_fields,
     config_to_dict,
     episode_seed,
     tensorboard_writer,
@@ -174,44 +175,8 @@ class OffPolicyConfig:
 
     def validate_common(self) -> None:
         """Refuse bad values of the shared fields, naming the field."""
-        require(self.total_steps >= 1, "total_steps must be >= 1")
-        require(
-            0.0 <= self.gamma <= 1.0,
-            f"gamma must be in [0, 1], got {self.gamma}",
-        )
-        require(self.lr > 0, f"lr must be > 0, got {self.lr}")
-        require(
-            self.batch_size >= 1,
-            f"batch_size must be >= 1, got {self.batch_size}",
-        )
-        require(
-            self.buffer_size >= self.batch_size,
-            f"batch_size ({self.batch_size}) must not exceed buffer_size "
-            f"({self.buffer_size})",
-        )
-        require(
-            self.learning_starts >= 0,
-            f"learning_starts must be >= 0, got {self.learning_starts}",
-        )
-        require(self.train_freq >= 1, "train_freq must be >= 1")
+        check_run_fields(self)
         require(self.gradient_steps >= 1, "gradient_steps must be >= 1")
-        require(
-            self.target_update in ("soft", "hard"),
-            "target_update must be 'soft' or 'hard', got "
-            f"{self.target_update!r}",
-        )
-        require(
-            0.0 < self.tau <= 1.0,
-            f"tau must be in (0, 1], got {self.tau} (0.005 is usual; 1 "
-            "copies)",
-        )
-        require(
-            self.target_update_every >= 1,
-            "target_update_every must be >= 1, got "
-            f"{self.target_update_every}",
-        )
-        require(self.n_step >= 1, f"n_step must be >= 1, got {self.n_step}")
-        require(self.sigma0 >= 0, f"sigma0 must be >= 0, got {self.sigma0}")
         require(
             len(self.hidden) >= 1 and all(h >= 1 for h in self.hidden),
             f"hidden must be a non-empty tuple of positive widths, got "
@@ -221,13 +186,6 @@ class OffPolicyConfig:
             self.eval_every_episodes >= 1,
             "eval_every_episodes must be >= 1, got "
             f"{self.eval_every_episodes}",
-        )
-        require(self.eval_episodes >= 0, "eval_episodes must be >= 0")
-        require(self.checkpoint_every >= 1, "checkpoint_every must be >= 1")
-        require(
-            self.stop_return is None or math.isfinite(self.stop_return),
-            "stop_return must be a finite float or None, got "
-            f"{self.stop_return}",
         )
         require(
             self.device in ("cpu", "cuda", "auto")

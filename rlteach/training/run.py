@@ -22,7 +22,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from rlteach.errors import RLTeachError
+from rlteach.errors import RLTeachError, require
 
 
 def write_atomic(path: Path, data: bytes) -> None:
@@ -77,6 +77,50 @@ class CSVLogger:
 
     def close(self) -> None:
         self._file.close()
+
+
+def check_run_fields(cfg: Any) -> None:
+    """Refuse bad values of the fields every agent's config has (DQN, SAC,
+    DDPG, TD3), naming the field: the budget, the optimiser, the replay,
+    the target networks, the seed's options, evaluation and checkpoints."""
+    require(cfg.total_steps >= 1, "total_steps must be >= 1")
+    require(
+        0.0 <= cfg.gamma <= 1.0, f"gamma must be in [0, 1], got {cfg.gamma}"
+    )
+    require(cfg.lr > 0, f"lr must be > 0, got {cfg.lr}")
+    require(
+        cfg.batch_size >= 1, f"batch_size must be >= 1, got {cfg.batch_size}"
+    )
+    require(
+        cfg.buffer_size >= cfg.batch_size,
+        f"batch_size ({cfg.batch_size}) must not exceed buffer_size "
+        f"({cfg.buffer_size})",
+    )
+    require(
+        cfg.learning_starts >= 0,
+        f"learning_starts must be >= 0, got {cfg.learning_starts}",
+    )
+    require(cfg.train_freq >= 1, "train_freq must be >= 1")
+    require(
+        cfg.target_update in ("soft", "hard"),
+        f"target_update must be 'soft' or 'hard', got {cfg.target_update!r}",
+    )
+    require(
+        0.0 < cfg.tau <= 1.0,
+        f"tau must be in (0, 1], got {cfg.tau} (0.005 is usual; 1 copies)",
+    )
+    require(
+        cfg.target_update_every >= 1,
+        f"target_update_every must be >= 1, got {cfg.target_update_every}",
+    )
+    require(cfg.n_step >= 1, f"n_step must be >= 1, got {cfg.n_step}")
+    require(cfg.sigma0 >= 0, f"sigma0 must be >= 0, got {cfg.sigma0}")
+    require(cfg.eval_episodes >= 0, "eval_episodes must be >= 0")
+    require(cfg.checkpoint_every >= 1, "checkpoint_every must be >= 1")
+    require(
+        cfg.stop_return is None or math.isfinite(cfg.stop_return),
+        f"stop_return must be a finite number or None, got {cfg.stop_return}",
+    )
 
 
 def read_log(path: Path) -> list[dict[str, str]]:
