@@ -18,9 +18,10 @@ What a frame shows depends on the environment:
   pixels with a tracking camera that follows the torso; shadows,
   reflections and multisample antialiasing are off (together they cost
   about 10x the frame rate on a CPU rasteriser).
-- Anything else: the environment's ``rgb_array`` image. CartPole's needs
-  pygame (``gymnasium[classic-control]``); without it the same picture is
-  drawn with numpy (:func:`draw_cartpole`).
+- Anything else: the environment's ``rgb_array`` image. CartPole's and
+  Pendulum's need pygame (``gymnasium[classic-control]``); without it the
+  same pictures are drawn with numpy (:func:`draw_cartpole`,
+  :func:`draw_pendulum`).
 
 gymnasium's own ``MujocoRenderer`` is not used for MuJoCo: it fixes the
 size when the environment is made, forces a free (not tracking) camera
@@ -36,6 +37,7 @@ shown, so an episode of ``n`` steps gives ``n`` frames.
 from __future__ import annotations
 
 import argparse
+import inspect
 import os
 import tempfile
 from collections.abc import Iterable, Iterator
@@ -231,6 +233,43 @@ def draw_cartpole(env) -> np.ndarray:
     return img
 
 
+def draw_pendulum(env, size: int = 500) -> np.ndarray:
+    r"""Draw Pendulum's state as a ``size`` x ``size`` RGB image, numpy only.
+
+    gymnasium's picture without pygame: the pivot at the centre, the red
+    rod at angle :math:`\theta` (0 is upright, as in the env), and a blue
+    bar at the bottom for the last torque applied (gymnasium draws an
+    arrow), right for positive, its length the torque over ``max_torque``.
+    ``env`` is the unwrapped ``PendulumEnv`` (``state``, ``last_u``,
+    ``max_torque``).
+    """
+    theta = float(np.asarray(env.state, dtype=np.float64)[0])
+    image = np.full((size, size, 3), 255, np.uint8)
+    rows, cols = np.mgrid[:size, :size].astype(np.float64)
+    centre, length = size / 2, 0.38 * size
+    dr, dc = -length * np.cos(theta), length * np.sin(theta)
+    # pixels near the segment from the pivot to the rod's tip
+    t = (rows - centre) * dr + (cols - centre) * dc
+    t = np.clip(t / (dr**2 + dc**2), 0.0, 1.0)
+    dist = np.hypot(rows - centre - t * dr, cols - centre - t * dc)
+    image[dist < 0.04 * size] = (204, 77, 77)
+    image[np.hypot(rows - centre, cols - centre) < 0.025 * size] = (40, 40, 40)
+    if env.last_u is not None:
+        bar = float(env.last_u) / float(env.max_torque) * 0.4 * size
+        lo, hi = sorted((int(centre), int(round(centre + bar))))
+        image[int(0.92 * size) : int(0.95 * size), lo : hi + 1] = (
+            60,
+            110,
+            200,
+        )
+    return image
+
+
+# numpy drawings for the classic-control envs whose renderer needs pygame,
+# recognised by an attribute of the unwrapped env
+_DRAWINGS = (("x_threshold", draw_cartpole), ("max_torque", draw_pendulum))
+
+
 class _MujocoCamera:
     """Offscreen renderer with a camera tracking the torso.
 
@@ -331,6 +370,18 @@ def _resolve_policy(policy, env_id: str | None):
 # the rollout loop
 
 
+def _takes_obs_only(fn) -> bool:
+    """Whether ``fn`` can be called as ``fn(obs)``: DQN's ``q_values(obs)``
+    can, DDPG's ``q_values(obs, action)`` (a critic) cannot."""
+    if not callable(fn):
+        return False
+    try:
+        inspect.signature(fn).bind(None)
+    except (TypeError, ValueError):
+        return False
+    return True
+
+
 class _Player:
     """Environment, renderer and policy of one rollout; yields frames."""
 
@@ -375,7 +426,7 @@ class _Player:
             else:
                 self.fps = float(self.env.metadata.get("render_fps") or 30)
         self.env.action_space.seed(seed)
-        self.has_q = callable(getattr(agent, "q_values", None))
+        self.has_q = _takes_obs_only(getattr(agent, "q_values", None))
         self.has_alpha = agent is not None and hasattr(agent, "alpha")
 
     def _render_pixels(self) -> np.ndarray:
@@ -386,13 +437,15 @@ class _Player:
         try:
             return np.asarray(self.env.render())
         except DependencyNotInstalled as err:
-            if not hasattr(self.env.unwrapped, "x_threshold"):
+            unwrapped = self.env.unwrapped
+            drawings = [d for a, d in _DRAWINGS if hasattr(unwrapped, a)]
+            if not drawings:
                 raise RLTeachError(
                     f"rendering {self.env_id} needs pygame: pip install "
                     '"gymnasium[classic-control]==1.4.0".'
                 ) from err
-            self._draw = draw_cartpole
-            return self._draw(self.env.unwrapped)
+            self._draw = drawings[0]
+            return self._draw(unwrapped)
 
     def frame(self, obs) -> np.ndarray:
         if self.camera is not None:
@@ -545,7 +598,8 @@ def rollout(
     width, height : int, optional
         Frame size. MuJoCo renders at this size (480 x 480 when not given).
         Other environments give their own image (Atari 210 x 160, CartPole
-        400 x 600), resized nearest-neighbour when a size is given.
+        400 x 600, Pendulum 500 x 500), resized nearest-neighbour when a
+        size is given.
     side_by_side : bool
         Atari only: show the agent's 4 x 84 x 84 stack to the right.
     progress : bool

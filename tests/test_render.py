@@ -129,6 +129,55 @@ def test_draw_cartpole_follows_the_state():
     assert np.nonzero(tilted[top])[0].mean() > 425  # leans right
 
 
+def test_draw_pendulum_follows_the_state_and_the_torque():
+    env = types.SimpleNamespace(state=(0.0, 0.0), last_u=None, max_torque=2.0)
+    red = (204, 77, 77)
+    upright = render.draw_pendulum(env, size=200)
+    assert upright.shape == (200, 200, 3)
+    rod = (upright == red).all(-1)
+    rows, cols = np.nonzero(rod)
+    # above the pivot (the rod is 8 px thick, round at its ends)
+    assert rows.max() <= 108 and rows.min() < 30
+    assert abs(cols.mean() - 100) < 1
+    blue = (60, 110, 200)
+    assert not (upright == blue).all(-1).any()  # no torque applied yet
+    env.state, env.last_u = (np.pi / 2, 0.0), 1.0
+    right = render.draw_pendulum(env, size=200)
+    rows, cols = np.nonzero((right == red).all(-1))
+    assert abs(rows.mean() - 100) < 1 and cols.min() >= 92  # points right
+    assert cols.max() > 170
+    bar = np.nonzero((right == blue).all(-1).any(0))[0]
+    assert bar.min() == 100 and bar.max() == 140  # half the max torque
+
+
+def test_pendulum_rollout_without_pygame():
+    ro = render.rollout(
+        "random", "Pendulum-v1", seed=0, max_steps=5, progress=False
+    )
+    assert ro.frames.shape == (5, 500, 500, 3)
+    assert ro.frames.dtype == np.uint8
+    # each frame shows the rod, and the torque bar from the second on
+    assert all((f == (204, 77, 77)).all(-1).sum() > 100 for f in ro.frames)
+    assert not (ro.frames[0] == (60, 110, 200)).all(-1).any()
+    assert (ro.frames[1] == (60, 110, 200)).all(-1).any()
+
+
+@pytest.mark.parametrize("algo", ["sac", "ddpg", "td3"])
+def test_continuous_agents_roll_out(algo):
+    from rlteach.agents import ddpg, sac
+
+    if algo == "sac":
+        cfg = sac.make_config("pendulum", hidden=(8, 8))
+        agent = sac.SACAgent(cfg, 3, 1, [-2.0], [2.0])
+    else:
+        cfg = ddpg.make_config("pendulum", algo=algo, hidden=(8, 8))
+        agent = ddpg.DDPGAgent(cfg, 3, 1, [-2.0], [2.0])
+    ro = render.rollout(agent, seed=1, max_steps=3, progress=False)
+    assert ro.frames.shape == (3, 500, 500, 3)
+    assert ro.q_values is None  # a critic needs an action: no Q row
+    assert ro.action.shape == (3, 1) and np.abs(ro.action).max() <= 2.0
+
+
 def test_hopper_video_round_trip(tmp_path):
     ro = render.rollout(
         "random",
