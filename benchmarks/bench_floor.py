@@ -506,9 +506,7 @@ def run(size: str = "full", repeats: int | None = None, threads: int = 1):
     )
 
     bf16_rows = []
-    pong = None  # the nature DQN setup as kept (variants start with nature)
     for v in cfg["variants"]:
-        setup = setups[f"dqn-{v}"]
         # built apart: a float32 CNN keeps the default memory layout
         fp32 = agents.dqn_setup(v, cfg["fill"], cnn_bf16=False)
         bf16 = agents.dqn_setup(v, cfg["fill"], cnn_bf16=True)
@@ -534,19 +532,19 @@ def run(size: str = "full", repeats: int | None = None, threads: int = 1):
             kept={"bf16 CNN, float32 head"} if amx else {"float32"},
         )
         bf16_rows.append({"variant": v, **bf16_error(fp32)})
-        kept_setup = bf16 if amx else fp32
-        if v == "nature":  # kept for the threads comparison below
-            pong = kept_setup
         for extra in (fp32, bf16):
-            if extra is not pong:
-                extra.env.close()
+            extra.env.close()
 
     # Threads last, in their own groups: after a two-thread call the
     # OpenMP workers keep spinning for a while, which slowed whatever
     # single-thread case ran next in the same rotation.
     for title, setup, n in (
         ("SAC update (batch 32)", base, calls),
-        ("DQN nature update, Pong (batch 32, as kept)", pong, dqn_calls),
+        (
+            "DQN nature update, Pong (batch 32, as kept)",
+            setups["dqn-nature"],
+            dqn_calls,
+        ),
     ):
         opt_rows += compare(
             title,
@@ -558,7 +556,6 @@ def run(size: str = "full", repeats: int | None = None, threads: int = 1):
             rounds=rounds,
             kept={"1 thread"},
         )
-    pong.env.close()
 
     common.print_table(
         f"Optimisations, alternating in one run (ms, medians of {rounds}; "
