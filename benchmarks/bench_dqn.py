@@ -49,45 +49,21 @@ def run(size: str = "full", repeats: int | None = None, threads: int = 1):
     samples = common.alternate(cases, rounds=repeats, warmup=0)
     rows, targets = [], {}
     for variant, _, sb3_label in PAIRS:
-        mine, theirs = samples[f"rlteach-{variant}"], samples[f"sb3-{variant}"]
-        ratio = common.paired_ratio(theirs, mine, "wall")
-        ratio_cpu = common.paired_ratio(theirs, mine, "cpu")
-        for label, s, r, rc in (
-            (f"rlteach DQN {variant}", mine, ratio, ratio_cpu),
-            (sb3_label, theirs, 1.0, 1.0),
-        ):
-            rows.append(
-                {
-                    "case": label,
-                    "variant": variant,
-                    "steps_per_s": 1.0 / common.median(s, "wall"),
-                    "ms_per_step": 1e3 * common.median(s, "wall"),
-                    "cpu_ms_per_step": 1e3 * common.median(s, "cpu"),
-                    "vs_sb3": r,
-                    "vs_sb3_cpu": rc,
-                    "samples": s,
-                }
-            )
+        pair, ratio = common.speed_rows(
+            (f"rlteach DQN {variant}", samples[f"rlteach-{variant}"]),
+            (sb3_label, samples[f"sb3-{variant}"]),
+            variant=variant,
+        )
+        rows += pair
         targets[f"dqn_{variant}_vs_sb3"] = {
             "target": f">= {TARGET}x SB3 steps/s",
             "measured": ratio,
             "met": ratio >= TARGET,
         }
-    common.print_table(
+    common.print_speed_table(
         f"DQN Pong preset, {loops.DQN_ENV}: training env steps/s "
         f"(medians of {repeats}; {threads} torch thread(s))",
-        ["case", "steps/s", "ms/step", "CPU ms/step", "x SB3", "x SB3 CPU"],
-        [
-            [
-                r["case"],
-                r["steps_per_s"],
-                r["ms_per_step"],
-                r["cpu_ms_per_step"],
-                r["vs_sb3"],
-                r["vs_sb3_cpu"],
-            ]
-            for r in rows
-        ],
+        rows,
     )
     return common.result(
         NAME,

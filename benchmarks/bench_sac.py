@@ -44,38 +44,13 @@ def run(size: str = "full", repeats: int | None = None, threads: int = 1):
         rounds=repeats,
         warmup=0,
     )
-    rows = []
-    for name, label in (("rlteach", "rlteach SAC"), ("sb3", "SB3 SAC")):
-        s = samples[name]
-        rows.append(
-            {
-                "case": label,
-                "steps_per_s": 1.0 / common.median(s, "wall"),
-                "ms_per_step": 1e3 * common.median(s, "wall"),
-                "cpu_ms_per_step": 1e3 * common.median(s, "cpu"),
-                "samples": s,
-            }
-        )
-    ratio = common.paired_ratio(samples["sb3"], samples["rlteach"], "wall")
-    ratio_cpu = common.paired_ratio(samples["sb3"], samples["rlteach"], "cpu")
-    rows[0]["vs_sb3"] = ratio
-    rows[0]["vs_sb3_cpu"] = ratio_cpu
-    rows[1]["vs_sb3"] = rows[1]["vs_sb3_cpu"] = 1.0
-    common.print_table(
+    rows, ratio = common.speed_rows(
+        ("rlteach SAC", samples["rlteach"]), ("SB3 SAC", samples["sb3"])
+    )
+    common.print_speed_table(
         f"SAC seed preset, {loops.SAC_ENV}: training env steps/s "
         f"(medians of {repeats}; {threads} torch thread(s))",
-        ["case", "steps/s", "ms/step", "CPU ms/step", "x SB3", "x SB3 CPU"],
-        [
-            [
-                r["case"],
-                r["steps_per_s"],
-                r["ms_per_step"],
-                r["cpu_ms_per_step"],
-                r["vs_sb3"],
-                r["vs_sb3_cpu"],
-            ]
-            for r in rows
-        ],
+        rows,
     )
     return common.result(
         NAME,

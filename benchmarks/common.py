@@ -177,6 +177,49 @@ def paired_ratio(
 # -- training-loop speed -------------------------------------------------
 
 
+def speed_rows(
+    mine: tuple[str, list[dict[str, float]]],
+    theirs: tuple[str, list[dict[str, float]]],
+    **extra: Any,
+) -> tuple[list[dict[str, Any]], float]:
+    """The two table rows of an rlteach-vs-SB3 training-speed pair, each
+    ``(label, per-step samples)``, and rlteach's wall-time ratio.
+
+    ``extra`` fields (e.g. the variant) go into both rows.
+    """
+    (mine_label, mine_s), (theirs_label, theirs_s) = mine, theirs
+    ratio = paired_ratio(theirs_s, mine_s, "wall")
+    ratio_cpu = paired_ratio(theirs_s, mine_s, "cpu")
+    rows = [
+        {
+            "case": label,
+            **extra,
+            "steps_per_s": 1.0 / median(s, "wall"),
+            "ms_per_step": 1e3 * median(s, "wall"),
+            "cpu_ms_per_step": 1e3 * median(s, "cpu"),
+            "vs_sb3": r,
+            "vs_sb3_cpu": rc,
+            "samples": s,
+        }
+        for label, s, r, rc in (
+            (mine_label, mine_s, ratio, ratio_cpu),
+            (theirs_label, theirs_s, 1.0, 1.0),
+        )
+    ]
+    return rows, ratio
+
+
+def print_speed_table(title: str, rows: list[dict[str, Any]]) -> None:
+    """Print :func:`speed_rows` rows."""
+    keys = ["case", "steps_per_s", "ms_per_step", "cpu_ms_per_step"]
+    keys += ["vs_sb3", "vs_sb3_cpu"]
+    print_table(
+        title,
+        ["case", "steps/s", "ms/step", "CPU ms/step", "x SB3", "x SB3 CPU"],
+        [[r[k] for k in keys] for r in rows],
+    )
+
+
 def step_clock_env(env: Any) -> Any:
     """Wrap ``env`` so that every ``step`` call stamps the clocks.
 
