@@ -496,12 +496,14 @@ class TargetPair:
     """
 
     def __init__(self, target: nn.Module, online: nn.Module) -> None:
-        self.target, self.online = target, online
-        pairs = _paired_tensors(target, online)
-        self._floats = [(t, o) for t, o in pairs if t.is_floating_point()]
-        self._others = [(t, o) for t, o in pairs if not t.is_floating_point()]
-        self._t = [t for t, _ in self._floats]
-        self._o = [o for _, o in self._floats]
+        self._pairs = _paired_tensors(target, online)
+        floats = [(t, o) for t, o in self._pairs if t.is_floating_point()]
+        # target and online float tensors, as the two lists foreach takes
+        self._t = [t for t, _ in floats]
+        self._o = [o for _, o in floats]
+        self._others = [
+            (t, o) for t, o in self._pairs if not t.is_floating_point()
+        ]
 
     def soft_update(self, tau: float) -> None:
         r""":math:`\bar\theta \leftarrow \tau \theta + (1 - \tau)
@@ -522,7 +524,7 @@ class TargetPair:
     def hard_update(self) -> None:
         r""":math:`\bar\theta \leftarrow \theta` for every tensor."""
         with torch.no_grad():
-            for t, o in self._floats + self._others:
+            for t, o in self._pairs:
                 t.copy_(o)
 
 
@@ -545,6 +547,4 @@ def hard_update(target: nn.Module, online: nn.Module) -> None:
 
     Book: eq-polyak
     """
-    with torch.no_grad():
-        for t, o in _paired_tensors(target, online):
-            t.copy_(o)
+    TargetPair(target, online).hard_update()
