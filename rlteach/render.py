@@ -194,6 +194,28 @@ def tile_stack(stack: np.ndarray, height: int) -> np.ndarray:
     return np.repeat(grid[:, :, None], 3, axis=2)
 
 
+def _near_segment(image: np.ndarray, start, delta, margin: float):
+    """The pixels around a segment, for drawing a rod.
+
+    The segment runs from ``start`` to ``start + delta`` (``(row, col)``).
+    Returns the view of ``image`` over its bounding box widened by
+    ``margin`` pixels, each pixel's row and column offsets from ``start``,
+    and the row and column offsets of each pixel from its nearest point on
+    the segment.
+    """
+    height, width = image.shape[:2]
+    (r_a, c_a), (dr, dc) = start, delta
+    r_b, c_b = r_a + dr, c_a + dc
+    r0 = int(np.clip(np.floor(min(r_a, r_b) - margin), 0, height))
+    r1 = int(np.clip(np.ceil(max(r_a, r_b) + margin), 0, height))
+    c0 = int(np.clip(np.floor(min(c_a, c_b) - margin), 0, width))
+    c1 = int(np.clip(np.ceil(max(c_a, c_b) + margin), 0, width))
+    rows = np.arange(r0, r1, dtype=np.float64)[:, None] - r_a
+    cols = np.arange(c0, c1, dtype=np.float64)[None, :] - c_a
+    t = np.clip((rows * dr + cols * dc) / (dr**2 + dc**2), 0.0, 1.0)
+    return image[r0:r1, c0:c1], rows, cols, (rows - t * dr, cols - t * dc)
+
+
 def draw_cartpole(env) -> np.ndarray:
     r"""Draw CartPole's state as a 400 x 600 RGB image with numpy only.
 
@@ -217,18 +239,10 @@ def draw_cartpole(env) -> np.ndarray:
     axle_r, axle_c = track - 17.5, cart_x
     tip_r = axle_r - pole_len * np.cos(theta)
     tip_c = axle_c + pole_len * np.sin(theta)
-    # pixels within 5 px of the pole's centre line, in its bounding box
-    r0 = int(np.clip(np.floor(min(axle_r, tip_r) - 6), 0, height))
-    r1 = int(np.clip(np.ceil(max(axle_r, tip_r) + 6), 0, height))
-    c0 = int(np.clip(np.floor(min(axle_c, tip_c) - 6), 0, width))
-    c1 = int(np.clip(np.ceil(max(axle_c, tip_c) + 6), 0, width))
-    rows = np.arange(r0, r1, dtype=np.float64)[:, None] - axle_r
-    cols = np.arange(c0, c1, dtype=np.float64)[None, :] - axle_c
-    dr, dc = tip_r - axle_r, tip_c - axle_c
-    t = np.clip((rows * dr + cols * dc) / (dr**2 + dc**2), 0.0, 1.0)
-    dist2 = (rows - t * dr) ** 2 + (cols - t * dc) ** 2
-    box = img[r0:r1, c0:c1]
-    box[dist2 <= 25.0] = (202, 152, 101)
+    box, rows, cols, (er, ec) = _near_segment(
+        img, (axle_r, axle_c), (tip_r - axle_r, tip_c - axle_c), 6
+    )
+    box[er**2 + ec**2 <= 25.0] = (202, 152, 101)  # 5 px from the centre
     box[rows**2 + cols**2 <= 25.0] = (129, 132, 203)
     return img
 
@@ -245,15 +259,14 @@ def draw_pendulum(env, size: int = 500) -> np.ndarray:
     """
     theta = float(np.asarray(env.state, dtype=np.float64)[0])
     image = np.full((size, size, 3), 255, np.uint8)
-    rows, cols = np.mgrid[:size, :size].astype(np.float64)
     centre, length = size / 2, 0.38 * size
-    dr, dc = -length * np.cos(theta), length * np.sin(theta)
-    # pixels near the segment from the pivot to the rod's tip
-    t = (rows - centre) * dr + (cols - centre) * dc
-    t = np.clip(t / (dr**2 + dc**2), 0.0, 1.0)
-    dist = np.hypot(rows - centre - t * dr, cols - centre - t * dc)
-    image[dist < 0.04 * size] = (204, 77, 77)
-    image[np.hypot(rows - centre, cols - centre) < 0.025 * size] = (40, 40, 40)
+    rod = (-length * np.cos(theta), length * np.sin(theta))
+    width = 0.04 * size
+    box, rows, cols, (er, ec) = _near_segment(
+        image, (centre, centre), rod, int(np.ceil(width)) + 1
+    )
+    box[np.hypot(er, ec) < width] = (204, 77, 77)
+    box[np.hypot(rows, cols) < 0.025 * size] = (40, 40, 40)
     if env.last_u is not None:
         bar = float(env.last_u) / float(env.max_torque) * 0.4 * size
         lo, hi = sorted((int(centre), int(round(centre + bar))))
