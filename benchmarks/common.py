@@ -32,23 +32,6 @@ RESULTS = REPO / "results" / "bench"
 # -- the machine -----------------------------------------------------------
 
 
-def cpu_flags() -> set[str]:
-    """CPU feature flags from /proc/cpuinfo (empty where unreadable)."""
-    try:
-        text = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return set()
-    for line in text.splitlines():
-        if line.startswith("flags"):
-            return set(line.split(":", 1)[1].split())
-    return set()
-
-
-def has_amx() -> bool:
-    """Whether the CPU has AMX bf16 tiles (fast bf16 matmuls in oneDNN)."""
-    return "amx_bf16" in cpu_flags()
-
-
 def cpu_model() -> str:
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -101,10 +84,12 @@ def machine_info() -> dict[str, Any]:
     """The facts a reader needs to compare these numbers with theirs."""
     import torch
 
+    from rlteach.nets.qnet import amx_available
+
     return {
         "cpu": cpu_model(),
         "cores": os.cpu_count(),
-        "amx_bf16": has_amx(),
+        "amx_bf16": amx_available(),
         "memory_gb": memory_total_gb(),
         "platform": platform.platform(),
         "torch_threads": torch.get_num_threads(),
