@@ -7,8 +7,8 @@ benchmark. Results go to ``results/bench/<name>.json`` and a summary of
 the targets to ``results/bench/summary.json``. ``book/performance.md``
 explains each one and shows a measured table.
 
-    rlteach bench                    # all seven, about 15 minutes
-    rlteach bench --quick            # smaller sizes, a few minutes
+    rlteach bench                    # all seven, about 7 minutes on 2 cores
+    rlteach bench --quick            # smaller sizes, about a minute
     rlteach bench --only sac,per     # some of them
     rlteach bench --only render      # headless MuJoCo rendering (extra)
 
@@ -63,7 +63,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--quick",
         action="store_true",
-        help="smaller sizes: a few minutes instead of about fifteen",
+        help="smaller sizes: about a minute instead of about seven",
     )
     p.add_argument(
         "--size",
