@@ -16,24 +16,7 @@ from rlteach.replay import (
     importance_weights,
     priorities,
 )
-
-
-def chi_square_critical(df, alpha=1e-3):
-    """Upper ``alpha`` quantile of chi-square(df): scipy, else the
-    Wilson-Hilferty approximation (within 1% for df >= 5)."""
-    try:
-        from scipy.stats import chi2
-    except ImportError:
-        z = {1e-3: 3.0902, 1e-6: 4.7534}[alpha]
-        h = 2.0 / (9.0 * df)
-        return df * (1.0 - h + z * np.sqrt(h)) ** 3
-    return float(chi2.ppf(1.0 - alpha, df))
-
-
-def chi_square(counts, expected):
-    """Pearson's statistic, computed by hand."""
-    counts, expected = np.asarray(counts), np.asarray(expected)
-    return float(((counts - expected) ** 2 / expected).sum())
+from tests.stats import chi_square, chi_square_critical
 
 
 def vector_storage(capacity=32, n_step=1, seed=0):
