@@ -1,4 +1,5 @@
-"""The command line: ``rlteach train | eval | render | book | assign | bench``.
+"""The command line: ``rlteach train | eval | plot | render | book | assign |
+bench | results``.
 
 Each subcommand is a thin layer over the library. A user error (an
 :class:`~rlteach.errors.RLTeachError`) prints one line, ``error: ...``,
@@ -33,6 +34,7 @@ commands:
   book           execute the chapters and build the HTML book
   assign         build or grade the classroom assignments
   bench          run the speed and memory benchmarks
+  results        publish a finished run into results/, list results/
 
 examples:
   rlteach train dqn --preset cartpole
@@ -210,6 +212,7 @@ COMMANDS = {
     "book": lambda argv: _delegate("rlteach.book", argv),
     "assign": lambda argv: _delegate("rlteach.assign", argv),
     "bench": lambda argv: _delegate("rlteach.bench", argv),
+    "results": lambda argv: _delegate("rlteach.results", argv),
 }
 
 

@@ -1,0 +1,384 @@
+r"""Full-scale results: publish a finished run into ``results/``, list them.
+
+A run the book shows lives in ``results/<name>/`` (DESIGN.md, "A run the
+book shows")::
+
+    results/<name>/
+      config.json            the full config (run_dir rewritten to here)
+      log.csv                every training and evaluation row
+      checkpoints/final.pt   the final checkpoint, without the replay
+      curve.png              the evaluation curve
+      video.mp4              a short rollout of the final policy
+      run.json               command, commit, wall time, steps/s, machine
+
+``rlteach results publish RUN --name NAME --command "..."`` writes such a
+folder from a finished run folder (kept anywhere, for instance outside
+the repository with its replay, so that it can resume); ``rlteach results
+list`` prints what ``results/`` holds. The book's results page and the
+intro are generated from :func:`summaries`, so they say only what these
+folders hold.
+
+The *final return* of a run is the mean of its evaluations in the last
+10% of its budget (at least the last one): a single evaluation of ten
+episodes is noisy, and the seed reports a best rather than a last value,
+so both are kept (``final_return``, ``best_return``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import math
+import os
+import platform
+import shutil
+import subprocess
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rlteach.errors import RLTeachError, require
+
+MAX_FILE_BYTES = 20 * 2**20
+FINAL_FRACTION = 0.1
+
+
+def _repo_root() -> Path:
+    from rlteach.book import repo_root
+
+    return repo_root()
+
+
+def results_root() -> Path:
+    return _repo_root() / "results"
+
+
+def git_commit(where: Path | None = None) -> str:
+    """The commit checked out at ``where`` (the repository), or ``""``."""
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"],
+            cwd=where or _repo_root(),
+            capture_output=True,
+            text=True,
+            check=True,
+        )
+    except (OSError, subprocess.CalledProcessError):
+        return ""
+    return out.stdout.strip()
+
+
+def machine() -> dict[str, Any]:
+    """What ran it: host, CPU model, core count, torch version."""
+    import torch
+
+    cpu = platform.processor()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {
+        "host": platform.node(),
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "system": platform.platform(),
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+    }
+
+
+def read_evaluations(log_csv: Path) -> tuple[list[int], list[float]]:
+    """(steps, eval_mean) of every evaluation row of a ``log.csv``."""
+    from rlteach.plots import load_runs
+
+    log = load_runs(log_csv.parent)[0]
+    steps, means = log["step"], log.get("eval_mean")
+    if means is None:
+        return [], []
+    keep = ~np.isnan(means)
+    return [int(s) for s in steps[keep]], [float(m) for m in means[keep]]
+
+
+def final_return(steps: Sequence[int], means: Sequence[float], budget: int):
+    """Mean evaluation over the last ``FINAL_FRACTION`` of ``budget``."""
+    if not means:
+        return None
+    start = (1 - FINAL_FRACTION) * budget
+    last = [m for s, m in zip(steps, means, strict=True) if s >= start]
+    return float(np.mean(last or [means[-1]]))
+
+
+def interquartile_mean(values: Sequence[float]) -> float:
+    """Mean of the middle 50% (Agarwal et al. 2021): the values between
+    the 25th and 75th percentiles, the boundary ones counted by the
+    fraction that falls inside."""
+    x = np.sort(np.asarray(values, dtype=float))
+    n = len(x)
+    require(n > 0, "interquartile_mean of no values")
+    # weight each sorted value by its overlap with [n/4, 3n/4]
+    lo, hi = n / 4, 3 * n / 4
+    edges = np.arange(n + 1)
+    w = np.clip(np.minimum(edges[1:], hi) - np.maximum(edges[:-1], lo), 0, 1)
+    return float((w * x).sum() / w.sum())
+
+
+def bootstrap_ci(values: Sequence[float], ci=0.95, n_boot=10_000, seed=0):
+    """Percentile bootstrap interval of the mean; ``(m, m)`` for one value."""
+    x = np.asarray(values, dtype=float)
+    require(len(x) > 0, "bootstrap_ci of no values")
+    if len(x) == 1:
+        return float(x[0]), float(x[0])
+    rng = np.random.default_rng(seed)
+    means = rng.choice(x, size=(n_boot, len(x))).mean(axis=1)
+    a = (1 - ci) / 2
+    return float(np.quantile(means, a)), float(np.quantile(means, 1 - a))
+
+
+def summary(folder: Path) -> dict[str, Any]:
+    """What one results folder holds: budget, state, scores, cost."""
+    folder = Path(folder)
+    config = json.loads((folder / "config.json").read_text())
+    info = {}
+    if (folder / "run.json").exists():
+        info = json.loads((folder / "run.json").read_text())
+    steps, means = read_evaluations(folder / "log.csv")
+    budget = int(config["total_steps"])
+    from rlteach.plots import load_runs
+
+    logged = load_runs(folder)[0]["step"]
+    reached = int(np.nanmax(logged)) if len(logged) else 0
+    complete = (folder / "checkpoints" / "final.pt").exists()
+    return {
+        "name": folder.name,
+        "algo": info.get("algo", ""),
+        "env_id": config.get("env_id", ""),
+        "seed": config.get("seed"),
+        "budget": budget,
+        "steps": reached,
+        "state": "complete" if complete else f"partial at {reached:,}",
+        "final_return": final_return(steps, means, budget),
+        "best_return": max(means) if means else None,
+        "evaluations": len(means),
+        "wall_seconds": info.get("wall_seconds"),
+        "steps_per_sec": info.get("steps_per_sec"),
+        "cpu": info.get("machine", {}).get("cpu", ""),
+        "device": info.get("device", config.get("device", "")),
+        "date": info.get("date", ""),
+    }
+
+
+def summaries(root: Path | None = None) -> list[dict[str, Any]]:
+    """:func:`summary` of every run folder in ``results/``, by name."""
+    root = Path(root or results_root())
+    if not root.is_dir():
+        return []
+    return [
+        summary(p)
+        for p in sorted(root.iterdir())
+        if (p / "config.json").is_file() and (p / "log.csv").is_file()
+    ]
+
+
+def _fmt(x, digits=0) -> str:
+    if x is None or (isinstance(x, float) and math.isnan(x)):
+        return "-"
+    return f"{x:,.{digits}f}"
+
+
+def markdown_table(rows: list[dict[str, Any]]) -> str:
+    """The runs as a Markdown table (the book's results page)."""
+    head = (
+        "| run | algo | env | budget | state | final return | best | "
+        "wall time | steps/s | machine |\n"
+        "| --- | --- | --- | ---: | --- | ---: | ---: | ---: | ---: | --- |"
+    )
+    lines = [head]
+    for r in rows:
+        wall = r["wall_seconds"]
+        lines.append(
+            f"| `{r['name']}` | {r['algo']} | {r['env_id']} | "
+            f"{r['budget']:,} | {r['state']} | {_fmt(r['final_return'], 1)}"
+            f" | {_fmt(r['best_return'], 1)} | "
+            f"{_fmt(wall / 3600, 2) + ' h' if wall else '-'} | "
+            f"{_fmt(r['steps_per_sec'], 0)} | {r['cpu'] or '-'} |"
+        )
+    return "\n".join(lines)
+
+
+def describe(rows: list[dict[str, Any]]) -> str:
+    """One sentence on what ``results/`` holds, for the intro."""
+    done = [r for r in rows if r["state"] == "complete"]
+    if not rows:
+        return (
+            "No full-scale run has been made yet: every 'At full scale' "
+            "section gives the commands and their costs."
+        )
+    envs = sorted({r["env_id"] for r in done})
+    algos = sorted({r["algo"] for r in done})
+    return (
+        f"`results/` holds {len(done)} complete full-scale run"
+        f"{'s' if len(done) != 1 else ''} ({', '.join(algos)} on "
+        f"{', '.join(envs)}) and {len(rows) - len(done)} partial; the "
+        "'At full scale' sections show those and give the commands of the "
+        "rest (see the results page)."
+        if done
+        else f"`results/` holds {len(rows)} partial run(s) and no complete "
+        "one yet."
+    )
+
+
+def publish(
+    run_dir: str | os.PathLike,
+    name: str,
+    command: str,
+    *,
+    commit: str | None = None,
+    root: Path | None = None,
+    video_seconds: float = 15.0,
+    progress: bool = False,
+) -> Path:
+    """Copy a finished run's small artifacts into ``results/<name>/``.
+
+    Writes config.json (``run_dir`` set to the new folder), log.csv,
+    checkpoints/final.pt (no replay), curve.png, video.mp4 (at most
+    ``video_seconds`` of the final policy) and run.json. Refuses a run
+    without ``final.pt`` (unfinished) or a file over 20 MB.
+    """
+    src = Path(run_dir)
+    final = src / "checkpoints" / "final.pt"
+    require(
+        final.is_file(),
+        f"{src} has no checkpoints/final.pt: the run has not finished "
+        "(resume it with `rlteach train ... --resume`)",
+    )
+    from rlteach.training.checkpoint import load_checkpoint
+
+    ckpt = load_checkpoint(final)
+    require("replay" not in ckpt, f"{final} holds a replay buffer")
+    require(
+        final.stat().st_size <= MAX_FILE_BYTES,
+        f"{final} is {final.stat().st_size / 2**20:.1f} MB, over the 20 MB "
+        "a results folder may hold",
+    )
+    dest = Path(root or results_root()) / name
+    (dest / "checkpoints").mkdir(parents=True, exist_ok=True)
+    config = json.loads((src / "config.json").read_text())
+    config["run_dir"] = f"results/{name}"
+    (dest / "config.json").write_text(json.dumps(config, indent=2) + "\n")
+    shutil.copyfile(src / "log.csv", dest / "log.csv")
+    shutil.copyfile(final, dest / "checkpoints" / "final.pt")
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from rlteach import plots, render
+
+    ax = plots.learning_curves(
+        {name: [dest]},
+        title=f"{config['env_id']}, {config['total_steps']:,} steps, "
+        f"seed {config['seed']}",
+    )
+    ax.figure.savefig(dest / "curve.png", dpi=100, bbox_inches="tight")
+    plt.close(ax.figure)
+
+    fps = 30.0
+    roll = render.rollout(
+        dest,
+        episodes=1,
+        seed=config["seed"],
+        max_steps=int(video_seconds * fps),
+        progress=progress,
+    )
+    render.write_video(roll, dest / "video.mp4", fps=roll.fps or fps)
+
+    started = (src / "config.json").stat().st_mtime
+    finished = final.stat().st_mtime
+    wall = max(finished - started, 1e-9)
+    steps, means = read_evaluations(dest / "log.csv")
+    info = {
+        "name": name,
+        "algo": ckpt.get("algo", ""),
+        "command": command,
+        "commit": commit if commit is not None else git_commit(),
+        "started": _iso(started),
+        "finished": _iso(finished),
+        "wall_seconds": round(wall, 1),
+        "wall_time_note": "from config.json written at the start to "
+        "final.pt written at the end",
+        "steps": int(ckpt.get("step", config["total_steps"])),
+        "steps_per_sec": round(int(ckpt.get("step", 0)) / wall, 1),
+        "threads": config.get("threads"),
+        "device": config.get("device", "cpu"),
+        "machine": machine(),
+        "final_return": final_return(steps, means, config["total_steps"]),
+        "best_return": max(means) if means else None,
+        "date": datetime.date.today().isoformat(),
+    }
+    (dest / "run.json").write_text(json.dumps(info, indent=2) + "\n")
+    for path in dest.rglob("*"):
+        require(
+            not path.is_file() or path.stat().st_size <= MAX_FILE_BYTES,
+            f"{path} is over 20 MB",
+        )
+    return dest
+
+
+def _iso(timestamp: float) -> str:
+    return datetime.datetime.fromtimestamp(
+        timestamp, tz=datetime.UTC
+    ).isoformat(timespec="seconds")
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="rlteach results",
+        description="Publish finished runs into results/ and list them.",
+    )
+    sub = p.add_subparsers(dest="action", required=True)
+    pub = sub.add_parser("publish", help="copy a finished run's artifacts")
+    pub.add_argument("run", help="the finished run folder")
+    pub.add_argument("--name", required=True, help="results/<name>")
+    pub.add_argument(
+        "--command", required=True, help="the command that made the run"
+    )
+    pub.add_argument(
+        "--commit", default=None, help="commit the run was made at"
+    )
+    pub.add_argument("--video-seconds", type=float, default=15.0)
+    sub.add_parser("list", help="print the table of results/")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    if args.action == "publish":
+        require(args.video_seconds > 0, "--video-seconds must be > 0")
+        dest = publish(
+            args.run,
+            args.name,
+            args.command,
+            commit=args.commit,
+            video_seconds=args.video_seconds,
+        )
+        print(f"wrote {dest}")
+        return 0
+    print(markdown_table(summaries()))
+    return 0
+
+
+if __name__ == "__main__":
+    import sys
+
+    try:
+        sys.exit(main())
+    except RLTeachError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        sys.exit(2)

@@ -1,0 +1,117 @@
+"""results/: publishing a finished run, the summaries the book reads."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from rlteach import results
+from rlteach.agents import load_agent, sac
+from rlteach.errors import RLTeachError
+from tests.continuous import tiny
+
+
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("published")
+    cfg = tiny(sac, tmp, total_steps=400, save_replay=True)
+    record = sac.train(cfg)
+    return record.run_dir, tmp
+
+
+def test_publish_writes_every_artifact(finished_run):
+    run_dir, tmp = finished_run
+    dest = results.publish(
+        run_dir,
+        "sac-pendulum-test-s0",
+        "rlteach train sac ...",
+        commit="abc123",
+        root=tmp / "results",
+        video_seconds=1.0,
+    )
+    names = {p.relative_to(dest).as_posix() for p in dest.rglob("*")}
+    assert {
+        "config.json",
+        "log.csv",
+        "checkpoints/final.pt",
+        "curve.png",
+        "video.mp4",
+        "run.json",
+    } <= names
+    info = json.loads((dest / "run.json").read_text())
+    assert info["algo"] == "sac"
+    assert info["commit"] == "abc123"
+    assert info["steps"] == 400
+    assert info["wall_seconds"] > 0
+    assert info["steps_per_sec"] == pytest.approx(
+        400 / info["wall_seconds"], rel=0.01
+    )
+    config = json.loads((dest / "config.json").read_text())
+    assert config["run_dir"] == "results/sac-pendulum-test-s0"
+    # the published folder is a run folder: eval loads it, and the replay
+    # (saved in the source's last.pt) did not come along
+    assert load_agent(dest).cfg.env_id == "Pendulum-v1"
+    assert not (dest / "checkpoints" / "last.pt").exists()
+
+    row = results.summary(dest)
+    steps, means = results.read_evaluations(dest / "log.csv")
+    assert row["state"] == "complete" and row["budget"] == 400
+    last = [m for s, m in zip(steps, means, strict=True) if s >= 360]
+    assert row["final_return"] == pytest.approx(np.mean(last or means[-1:]))
+    assert row["best_return"] == pytest.approx(max(means))
+    table = results.markdown_table(results.summaries(tmp / "results"))
+    assert "`sac-pendulum-test-s0`" in table and "complete" in table
+    assert "1 complete full-scale run" in results.describe([row])
+
+
+def test_publish_refuses_an_unfinished_run(finished_run, tmp_path):
+    run_dir, _ = finished_run
+    (tmp_path / "run").mkdir()
+    for name in ("config.json", "log.csv"):
+        (tmp_path / "run" / name).write_bytes((run_dir / name).read_bytes())
+    with pytest.raises(RLTeachError, match="has not finished"):
+        results.publish(tmp_path / "run", "x", "cmd", root=tmp_path / "r")
+    assert not (tmp_path / "r").exists()
+
+
+def test_a_partial_folder_is_listed_as_partial(finished_run, tmp_path):
+    run_dir, _ = finished_run
+    folder = tmp_path / "r" / "partial-s0"
+    folder.mkdir(parents=True)
+    lines = (run_dir / "log.csv").read_text().splitlines()
+    (folder / "log.csv").write_text("\n".join(lines[:5]) + "\n")
+    (folder / "config.json").write_bytes(
+        (run_dir / "config.json").read_bytes()
+    )
+    row = results.summaries(tmp_path / "r")[0]
+    assert row["state"].startswith("partial at")
+    assert "0 complete" not in results.describe([row])
+
+
+@pytest.mark.parametrize(
+    "values, expected",
+    [
+        ([1, 2, 3, 4], 2.5),  # the middle two
+        ([5, 1, 4, 2, 3], 3.0),  # 0.75*2 + 3 + 0.75*4 over 2.5
+        ([7.0], 7.0),
+        ([1, 2, 3, 4, 100, 200, 300, 400], 76.75),  # 3, 4, 100, 200
+    ],
+)
+def test_interquartile_mean_by_hand(values, expected):
+    assert results.interquartile_mean(values) == pytest.approx(expected)
+
+
+def test_bootstrap_ci_covers_the_mean_and_shrinks_with_n():
+    rng = np.random.default_rng(0)
+    small, large = rng.normal(size=5), rng.normal(size=500)
+    lo, hi = results.bootstrap_ci(small)
+    assert lo < small.mean() < hi
+    lo2, hi2 = results.bootstrap_ci(large)
+    assert hi2 - lo2 < hi - lo
+    assert results.bootstrap_ci([3.0]) == (3.0, 3.0)
+
+
+def test_no_results_is_said_plainly():
+    assert "No full-scale run" in results.describe([])
