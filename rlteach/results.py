@@ -32,6 +32,7 @@ import json
 import math
 import os
 import platform
+import re
 import shutil
 import subprocess
 from collections.abc import Sequence
@@ -231,6 +232,81 @@ def describe(rows: list[dict[str, Any]]) -> str:
         else f"`results/` holds {len(rows)} partial run(s) and no complete "
         "one yet."
     )
+
+
+# Published returns that place ours (cited in book/references.md):
+# (algo, env) -> [(source, return)]. Other implementations, settings and
+# env versions; book/results.md says how they differ.
+REFERENCES: dict[tuple[str, str], list[tuple[str, float]]] = {
+    ("sac", "Hopper-v5"): [
+        ("seed, best (fixed alpha; budget not stated)", 3620),
+        ("CleanRL SAC, 1M steps", 2300),
+        ("Tianshou SAC, 1M steps", 3540),
+    ],
+    ("sac", "HalfCheetah-v5"): [
+        ("seed, best (learned alpha; budget not stated)", 12281),
+        ("CleanRL SAC, 1M steps", 9600),
+        ("Tianshou SAC, 1M steps", 12100),
+    ],
+    ("sac", "Ant-v5"): [
+        ("seed, best (learned alpha; budget not stated)", 6336),
+        ("Tianshou SAC, 1M steps", 5850),
+    ],
+    ("ddpg", "Hopper-v5"): [("TD3 paper, 'Our DDPG', 1M steps", 1860)],
+    ("ddpg", "HalfCheetah-v5"): [("TD3 paper, 'Our DDPG', 1M steps", 8580)],
+    ("ddpg", "Ant-v5"): [("TD3 paper, 'Our DDPG', 1M steps", 890)],
+}
+
+
+def configuration(name: str) -> str:
+    """A run's configuration: its name without the ``-s<seed>`` suffix."""
+    return re.sub(r"-s\d+$", "", name)
+
+
+def aggregate(rows: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Final returns of the complete runs, grouped by configuration:
+    seeds, mean, 95% bootstrap interval, IQM."""
+    groups: dict[str, list[dict[str, Any]]] = {}
+    for r in rows:
+        if r["state"] == "complete" and r["final_return"] is not None:
+            groups.setdefault(configuration(r["name"]), []).append(r)
+    out = {}
+    for key, runs in sorted(groups.items()):
+        finals = [r["final_return"] for r in runs]
+        out[key] = {
+            "algo": runs[0]["algo"],
+            "env_id": runs[0]["env_id"],
+            "budget": runs[0]["budget"],
+            "seeds": sorted(r["seed"] for r in runs),
+            "mean": float(np.mean(finals)),
+            "ci": bootstrap_ci(finals),
+            "iqm": interquartile_mean(finals),
+        }
+    return out
+
+
+def configuration_table(rows: list[dict[str, Any]]) -> str:
+    """Markdown: each configuration's final return over seeds, beside
+    the published numbers for its algorithm and task."""
+    groups = aggregate(rows)
+    if not groups:
+        return "No configuration has a complete run yet."
+    lines = [
+        "| configuration | env | budget | seeds | final return: mean "
+        "[95% CI] | IQM | published |",
+        "| --- | --- | ---: | ---: | --- | ---: | --- |",
+    ]
+    for key, g in groups.items():
+        family = "sac" if g["algo"] == "sac" else g["algo"]
+        refs = REFERENCES.get((family, g["env_id"]), [])
+        published = "; ".join(f"{src}: {v:,.0f}" for src, v in refs) or "-"
+        lo, hi = g["ci"]
+        lines.append(
+            f"| `{key}` | {g['env_id']} | {g['budget']:,} | "
+            f"{len(g['seeds'])} | {g['mean']:,.1f} [{lo:,.1f}, {hi:,.1f}] | "
+            f"{g['iqm']:,.1f} | {published} |"
+        )
+    return "\n".join(lines)
 
 
 def publish(

@@ -106,6 +106,37 @@ def test_chapter_executes(chapter):
         pytest.fail(str(exc), pytrace=False)
 
 
+PAGES = [
+    e
+    for e in book.toc_entries(BOOK)
+    if e not in TOC_CHAPTERS and book.is_notebook(BOOK / f"{e}.md")
+]
+
+
+def test_the_generated_pages_are_notebooks():
+    """The intro's sentence on the results and the results page are
+    generated from results/ when the book builds."""
+    assert {"intro", "results"} <= set(PAGES)
+
+
+@pytest.mark.parametrize("page", PAGES)
+def test_generated_page_executes(page):
+    try:
+        nb, _ = book.execute(
+            BOOK / f"{page}.md", timeout=120, cwd=BOOK, threads=_threads()
+        )
+    except book.ChapterError as exc:
+        pytest.fail(str(exc), pytrace=False)
+    text = "".join(
+        "".join(out.get("data", {}).get("text/markdown", ""))
+        for cell in nb.cells
+        for out in cell.get("outputs", [])
+    )
+    from rlteach import results
+
+    assert results.describe(results.summaries()) in text
+
+
 def test_html_builds_offline_without_executing(tmp_path):
     result = book.build_html(
         BOOK, out=tmp_path / "_build", execute_notebooks="off"

@@ -115,3 +115,28 @@ def test_bootstrap_ci_covers_the_mean_and_shrinks_with_n():
 
 def test_no_results_is_said_plainly():
     assert "No full-scale run" in results.describe([])
+
+
+def test_configuration_table_groups_seeds_and_cites_references():
+    rows = [
+        dict(
+            name=f"sac-hopper-auto-s{seed}",
+            state="complete",
+            final_return=ret,
+            algo="sac",
+            env_id="Hopper-v5",
+            budget=1000,
+            seed=seed,
+        )
+        for seed, ret in [(0, 100.0), (1, 300.0), (2, 200.0)]
+    ]
+    rows.append(dict(rows[0], name="sac-hopper-auto-s3", state="partial"))
+    groups = results.aggregate(rows)
+    assert list(groups) == ["sac-hopper-auto"]
+    group = groups["sac-hopper-auto"]
+    assert group["seeds"] == [0, 1, 2]  # the partial run is left out
+    assert group["mean"] == pytest.approx(200.0)
+    assert group["ci"][0] <= 200.0 <= group["ci"][1]
+    table = results.configuration_table(rows)
+    assert "| 3 | 200.0 [" in table and "3,620" in table
+    assert "No configuration" in results.configuration_table(rows[3:])
