@@ -127,6 +127,31 @@ def test_dqn_refuses_continuous_actions(tmp_path):
         dqn.train(cfg)
 
 
+def test_eq_per_weights_beta_schedule_of_the_agent(tmp_path):
+    # beta rises "over the course of training": beta_start until the first
+    # update at learning_starts, then linearly to beta_end at total_steps
+    from rlteach.envs.make import make_env
+
+    cfg = tiny(
+        tmp_path,
+        prioritized=True,
+        total_steps=1_100,
+        learning_starts=100,
+        per_beta_start=0.4,
+        per_beta_end=1.0,
+    )
+    env = make_env("CartPole-v1", seed=0)
+    replay = dqn.make_replay(cfg, env.observation_space, atari=False)
+    steps = (0, 50, 100, 350, 600, 1_100, 5_000)
+    assert [replay.beta(t) for t in steps] == pytest.approx(
+        [0.4, 0.4, 0.4, 0.55, 0.7, 1.0, 1.0]
+    )
+    # learning_starts beyond the budget: beta stays at beta_start
+    cfg = tiny(tmp_path, prioritized=True, total_steps=50)
+    replay = dqn.make_replay(cfg, env.observation_space, atari=False)
+    assert replay.beta(50) == pytest.approx(0.4)
+
+
 def test_truncation_is_not_termination_in_replay(tmp_path):
     # CartPole-v1 truncates at 500 steps; a run with a 30-step limit must
     # store those ends as bootstrapped (done=0), terminations as done=1.

@@ -146,8 +146,8 @@ class DQNConfig:
     per_omega: float = 0.5
     """Priority exponent (the seed's setup uses 0.5; its 2.3.3 says 2)."""
     per_beta_start: float = 0.4
-    """Initial importance-sampling exponent, annealed to ``per_beta_end``
-    over the run."""
+    """Importance-sampling exponent until ``learning_starts``, annealed
+    linearly to ``per_beta_end`` at ``total_steps``."""
     per_beta_end: float = 1.0
     """Final importance-sampling exponent."""
     sigma0: float = 0.5
@@ -564,8 +564,12 @@ def make_replay(cfg: DQNConfig, obs_space, atari: bool):
         omega=cfg.per_omega,
         beta_start=cfg.per_beta_start,
         beta_end=cfg.per_beta_end,
-        # beta(step) is read at the global env step: anneal over the run.
-        beta_steps=cfg.total_steps,
+        # beta(step) is read at the global env step. It rises "over the
+        # course of training" (the seed, after Schaul et al.): from
+        # beta_start at learning_starts, the first update, to beta_end
+        # at total_steps.
+        beta_steps=max(cfg.total_steps - cfg.learning_starts, 1),
+        beta_from=cfg.learning_starts,
     )
 
 

@@ -140,11 +140,16 @@ class PrioritizedReplay:
     omega : float
         Priority exponent :math:`\omega` (0 = uniform).
     beta_start, beta_end : float
-        IS exponent at step 0 and from ``beta_steps`` on.
+        IS exponent up to step ``beta_from`` and from
+        ``beta_from + beta_steps`` on.
     beta_steps : int
         Steps over which :math:`\beta` rises linearly.
     eps : float
         :math:`\epsilon` added to :math:`|\delta|`.
+    beta_from : int
+        Step at which the rise starts (the DQN agent passes
+        ``learning_starts``, when the updates that the weights correct
+        begin).
 
     Notes
     -----
@@ -162,6 +167,7 @@ class PrioritizedReplay:
         beta_end: float,
         beta_steps: int,
         eps: float = 1e-6,
+        beta_from: int = 0,
     ) -> None:
         require(
             isinstance(storage, RingReplay),
@@ -182,6 +188,10 @@ class PrioritizedReplay:
             f"beta_steps={beta_steps!r} must be an integer >= 1",
         )
         require(
+            isinstance(beta_from, int | np.integer) and beta_from >= 0,
+            f"beta_from={beta_from!r} must be an integer >= 0",
+        )
+        require(
             np.isfinite(eps) and eps > 0,
             f"eps={eps!r} must be > 0 so that no priority is 0",
         )
@@ -190,6 +200,7 @@ class PrioritizedReplay:
         self.beta_start = float(beta_start)
         self.beta_end = float(beta_end)
         self.beta_steps = int(beta_steps)
+        self.beta_from = int(beta_from)
         self.eps = float(eps)
         self.tree = SumTree(storage.capacity)
         self.max_priority = 1.0
@@ -229,9 +240,13 @@ class PrioritizedReplay:
         return self.storage.gather(indices)
 
     def beta(self, step: int) -> float:
-        r""":math:`\beta` at training step ``step``."""
+        r""":math:`\beta` at step ``step``: ``beta_start`` until
+        ``beta_from``, then linear to ``beta_end`` over ``beta_steps``."""
         return annealed_beta(
-            step, self.beta_start, self.beta_end, self.beta_steps
+            step - self.beta_from,
+            self.beta_start,
+            self.beta_end,
+            self.beta_steps,
         )
 
     def add(

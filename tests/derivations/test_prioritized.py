@@ -329,6 +329,12 @@ def test_eq_per_weights_beta_schedule():
     assert annealed_beta(10**6, 0.4, 1.0, 100) == pytest.approx(1.0)
     buf = PrioritizedReplay(vector_storage(4), 0.5, 0.4, 1.0, 10)
     assert buf.beta(5) == pytest.approx(0.7)
+    late = PrioritizedReplay(
+        vector_storage(4), 0.5, 0.4, 1.0, 10, beta_from=20
+    )
+    assert [late.beta(t) for t in (0, 20, 25, 30, 99)] == pytest.approx(
+        [0.4, 0.4, 0.7, 1.0, 1.0]
+    )
 
 
 def test_eq_per_weights_constructor_errors():
@@ -336,6 +342,7 @@ def test_eq_per_weights_constructor_errors():
         (dict(omega=-1.0), "omega"),
         (dict(beta_start=1.5), "beta_start"),
         (dict(beta_steps=0), "beta_steps"),
+        (dict(beta_from=-1), "beta_from"),
         (dict(eps=0.0), "eps"),
     ):
         args = dict(omega=0.5, beta_start=0.4, beta_end=1.0, beta_steps=10)
