@@ -4,6 +4,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 from gymnasium.spaces import Box
+from gymnasium.utils.env_checker import check_env
 from gymnasium.wrappers import (
     AtariPreprocessing,
     FrameStackObservation,
@@ -14,6 +15,7 @@ from gymnasium.wrappers import (
 )
 
 from rlteach.envs import (
+    AgentStepLimit,
     EpisodicLife,
     FireReset,
     check_box,
@@ -73,7 +75,7 @@ def test_wrapper_order_train_and_eval():
         FireReset,
         EpisodicLife,
         RecordEpisodeStatistics,
-        TimeLimit,
+        AgentStepLimit,
         AtariPreprocessing,
     ]
     evaluation = make_env("BreakoutNoFrameskip-v4", seed=0, for_eval=True)
@@ -81,7 +83,7 @@ def test_wrapper_order_train_and_eval():
         FrameStackObservation,
         FireReset,
         RecordEpisodeStatistics,
-        TimeLimit,
+        AgentStepLimit,
         AtariPreprocessing,
     ]
     pre = train
@@ -204,6 +206,90 @@ def test_fire_reset_serves_the_ball():
     assert _ale(raw).lives() == 5
 
 
+class _ActionLog(gym.Wrapper):
+    def __init__(self, env):
+        super().__init__(env)
+        self.actions = []
+
+    def step(self, action):
+        self.actions.append(int(action))
+        return self.env.step(action)
+
+
+def test_fire_reset_presses_fire_then_action_2():
+    # as baselines' FireResetEnv, which the seed's list names
+    log = _ActionLog(AtariPreprocessing(gym.make("BreakoutNoFrameskip-v4")))
+    env = FireReset(log)
+    env.reset(seed=0)
+    assert log.actions == [1, 2]
+    env.step(3)
+    env.reset(seed=1)
+    assert log.actions == [1, 2, 3, 1, 2]
+
+
+def _steps_to_first_lost_life(seed):
+    env = make_env("BreakoutNoFrameskip-v4", seed=seed)
+    for n in range(1, 1000):
+        _, _, terminated, _, info = env.step(0)
+        if terminated:
+            assert not info["game_over"] and _ale(env).lives() == 4
+            return n
+    pytest.fail("no life lost in 1000 NOOP steps")
+
+
+def test_life_lost_on_the_truncating_step_is_terminal():
+    n = _steps_to_first_lost_life(seed=0)
+    # the time limit also counts the FIRE and action-2 presses at reset
+    env = make_env("BreakoutNoFrameskip-v4", seed=0, max_episode_steps=n + 2)
+    for _ in range(n - 1):
+        assert env.step(0)[2:4] == (False, False)
+    _, _, terminated, truncated, info = env.step(0)
+    assert (terminated, truncated) == (True, True)  # as baselines / SB3
+    assert not info["game_over"]  # the game itself goes on
+    assert _ale(env).lives() == 4
+    env.reset()  # after a truncation the reset is a real one
+    assert _ale(env).lives() == 5
+
+
+def _wrapper_kinds(env):
+    return [type(w) for w in _wrappers_objs(env)]
+
+
+@pytest.mark.parametrize("for_eval", [False, True], ids=["train", "eval"])
+@pytest.mark.parametrize(
+    "env_id",
+    [
+        "PongNoFrameskip-v4",
+        "BreakoutNoFrameskip-v4",
+        "FreewayNoFrameskip-v4",
+        "ALE/Pong-v5",
+        "CartPole-v1",
+        "Pendulum-v1",
+        "InvertedPendulum-v5",
+        "Hopper-v5",
+    ],
+)
+def test_gymnasium_check_env_and_spec_rebuild(env_id, for_eval):
+    env = make_env(env_id, seed=0, for_eval=for_eval)
+    # human rendering needs a display, classic control's needs pygame
+    # (the book draws those itself): rgb_array is checked below
+    check_env(env, skip_render_check=True)
+    pixels = is_atari(env_id) or env_id.endswith("-v5")
+    again = env.spec.make(render_mode="rgb_array" if pixels else None)
+    assert _wrapper_kinds(again) == _wrapper_kinds(env)
+    if pixels:
+        again.reset(seed=0)
+        assert again.render().ndim == 3
+    env.action_space.seed(1)
+    actions = [env.action_space.sample() for _ in range(15)]
+    rollouts = []
+    for e in (env, again):
+        obs = [e.reset(seed=5)[0]]
+        obs += [e.step(a)[0] for a in actions]
+        rollouts.append(np.stack(obs))
+    np.testing.assert_array_equal(rollouts[0], rollouts[1])
+
+
 def test_fire_reset_only_for_fire_games():
     env = make_env("FreewayNoFrameskip-v4", seed=0)  # NOOP, UP, DOWN
     assert FireReset not in _wrappers(env)
@@ -214,9 +300,11 @@ def test_fire_reset_only_for_fire_games():
 def test_time_limit_counts_agent_steps():
     env = make_env("PongNoFrameskip-v4", seed=0, max_episode_steps=10)
     env.reset()
-    # the FIRE press at reset is an agent step of the game too
-    truncated = [env.step(0)[3] for _ in range(9)]
-    assert truncated == [False] * 8 + [True]
+    # the FIRE and action-2 presses at reset are agent steps too
+    steps = [env.step(0) for _ in range(8)]
+    assert [s[3] for s in steps] == [False] * 7 + [True]
+    # truncation is not game over
+    assert not steps[-1][2] and not steps[-1][4]["game_over"]
     default = make_atari("PongNoFrameskip-v4", max_episode_steps=None)
     limit = next(
         w for w in _wrappers_objs(default) if isinstance(w, TimeLimit)

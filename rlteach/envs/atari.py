@@ -24,10 +24,18 @@ innermost), the time limit would count emulator frames and restart at every
 lost life, and the no-op starts would be replayed after every lost life.
 The order above is the one the baselines code the seed borrowed from
 actually applies: no-ops, frame skip and the time limit work on the real
-game, the loss-of-life episode boundary is laid on top of that, and FIRE is
-pressed after every reset, pseudo-resets included (Breakout needs FIRE to
-serve a new ball after each lost life). Moving the grayscale/resize step
-inside FireReset changes nothing, since FireReset ignores the pixels.
+game, the loss-of-life episode boundary is laid on top of that, and FIRE
+then action 2 are pressed after every reset, pseudo-resets included
+(Breakout needs FIRE to serve a new ball after each lost life). Moving the
+grayscale/resize step inside FireReset changes nothing, since FireReset
+ignores the pixels.
+
+The two hand-written wrappers follow gymnasium's conventions (they record
+their constructor arguments with ``gymnasium.utils.RecordConstructorArgs``),
+so ``env.spec`` describes the whole stack and ``env.spec.make()`` rebuilds
+it, as vector envs, pickling and ``gymnasium.utils.env_checker.check_env``
+need. The time limit is gymnasium's ``TimeLimit`` under the name
+:class:`AgentStepLimit`, which only records its place in the spec.
 
 Decisions the seed leaves open:
 
@@ -35,9 +43,9 @@ Decisions the seed leaves open:
   (``env.step`` calls, each 4 emulator frames), like every gymnasium
   ``TimeLimit``. The default 27_000 steps is the usual 108_000 frames, i.e.
   30 minutes of play at 60 Hz (Machado et al. 2018). The count covers the
-  whole game, the FIRE press after a reset and the NOOP after a lost life
-  included, since TimeLimit sits inside FireReset and EpisodicLife; it
-  restarts only at real resets. ALE's own frame cap
+  whole game, the FIRE and action-2 presses after a reset and the NOOP
+  after a lost life included, since TimeLimit sits inside FireReset and
+  EpisodicLife; it restarts only at real resets. ALE's own frame cap
   (``max_num_frames_per_episode``, 108_000 in the registry) is turned off
   so that this is the only limit; the no-op starts are not counted.
 - **Sticky actions.** The emulator always runs with ``frameskip=1`` (the
@@ -104,17 +112,22 @@ def clip_reward(reward: float) -> float:
     return float(np.sign(reward))
 
 
-class EpisodicLife(gym.Wrapper):
+class EpisodicLife(gym.Wrapper, gym.utils.RecordConstructorArgs):
     r"""End the learning episode at every lost life; reset only at game over.
 
     ``step`` returns ``terminated=True`` when the number of lives drops (and
     lives remain), so value targets stop bootstrapping there: losing a life
     is "death" for the learner, which speeds up learning (Mnih et al. 2015).
-    The ``reset`` that follows such a step does not restart the game: it
+    A life lost on the very step where the time limit truncates the game
+    returns ``terminated=True`` and ``truncated=True`` (as the baselines
+    wrapper does): the life was lost, whatever else happened.
+
+    The ``reset`` that follows a lost life does not restart the game: it
     takes one NOOP step and the game goes on with one life less. Every
     other ``reset`` (after game over, after a time-limit truncation, or
     one called mid-episode) really resets the emulator. Every step's info
-    carries ``info["game_over"]``, true only when the game itself ended.
+    carries ``info["game_over"]``, true only when the game itself ended
+    (not when the time limit cut it: ``truncated`` says that).
 
     Written here because gymnasium has no equivalent:
     ``AtariPreprocessing(terminal_on_life_loss=True)`` ends the episode on a
@@ -127,28 +140,30 @@ class EpisodicLife(gym.Wrapper):
     """
 
     def __init__(self, env: gym.Env) -> None:
-        super().__init__(env)
+        gym.utils.RecordConstructorArgs.__init__(self)
+        gym.Wrapper.__init__(self, env)
         self.lives = 0
         self.life_lost = False
+        self.real_done = True
 
     def _ale_lives(self) -> int:
         return int(self.env.unwrapped.ale.lives())
 
     def step(self, action: Any):
         obs, reward, terminated, truncated, info = self.env.step(action)
-        game_over = bool(terminated or truncated)
         lives = self._ale_lives()
         # lives > 0: some games reach 0 lives a few frames before game
         # over; the real termination is reported by the game itself.
-        self.life_lost = 0 < lives < self.lives and not game_over
+        self.life_lost = 0 < lives < self.lives and not terminated
         self.lives = lives
-        info["game_over"] = game_over
+        self.real_done = bool(terminated or truncated)
+        info["game_over"] = bool(terminated)
         return obs, reward, terminated or self.life_lost, truncated, info
 
     def reset(
         self, *, seed: int | None = None, options: dict | None = None
     ) -> tuple[Any, dict]:
-        if self.life_lost:
+        if self.life_lost and not self.real_done:
             # A no-op moves past the frame where the life was lost.
             obs, _, terminated, truncated, info = self.env.step(0)
             if terminated or truncated:
@@ -157,34 +172,58 @@ class EpisodicLife(gym.Wrapper):
             obs, info = self.env.reset(seed=seed, options=options)
         self.lives = self._ale_lives()
         self.life_lost = False
+        self.real_done = False
         return obs, info
 
 
-class FireReset(gym.Wrapper):
-    r"""Press FIRE after every reset, for games that wait for it to start.
+class AgentStepLimit(TimeLimit):
+    r"""gymnasium's ``TimeLimit``, remembered in ``env.spec`` where it sits.
+
+    The limit is gymnasium's own wrapper; only its record in ``env.spec``
+    changes. ``TimeLimit`` writes itself into ``spec.max_episode_steps``,
+    and ``spec.make()`` would then apply it directly on the emulator,
+    inside the frame skip, where it would count emulator frames. Recorded
+    as an ordinary wrapper instead, it is rebuilt at its own place, above
+    the frame skip, counting agent steps.
+    """
+
+    @property
+    def spec(self):
+        return gym.Wrapper.spec.fget(self)
+
+
+class FireReset(gym.Wrapper, gym.utils.RecordConstructorArgs):
+    r"""Press FIRE, then action 2, after every reset, for games that wait.
 
     Breakout, for instance, serves no ball until FIRE is pressed; an agent
-    that has not yet learned to press it would see nothing happen. Written
+    that has not yet learned to press it would see nothing happen. This is
+    the baselines ``FireResetEnv`` that the seed's list names: FIRE
+    (action 1), then action 2 (RIGHT in Breakout and Pong, UP in Boxing),
+    each step restarting the game should it end. Both steps count towards
+    the time limit and their rewards are dropped (0 in practice). Written
     here because gymnasium has no such wrapper. Used only for games whose
-    action 1 is FIRE (:func:`has_fire_action`); the reward of the FIRE step
-    is dropped (it is 0 in practice).
+    action 1 is FIRE (:func:`has_fire_action`), which have at least three
+    actions.
     """
 
     def __init__(self, env: gym.Env) -> None:
-        super().__init__(env)
+        meanings = env.unwrapped.get_action_meanings()
         require(
-            has_fire_action(env),
-            f"FireReset needs a game whose action 1 is FIRE; this one has "
-            f"{env.unwrapped.get_action_meanings()}",
+            has_fire_action(env) and len(meanings) >= 3,
+            f"FireReset needs a game whose action 1 is FIRE (and that has "
+            f"an action 2); this one has {meanings}",
         )
+        gym.utils.RecordConstructorArgs.__init__(self)
+        gym.Wrapper.__init__(self, env)
 
     def reset(
         self, *, seed: int | None = None, options: dict | None = None
     ) -> tuple[Any, dict]:
-        self.env.reset(seed=seed, options=options)
-        obs, _, terminated, truncated, info = self.env.step(1)
-        if terminated or truncated:
-            obs, info = self.env.reset(options=options)
+        obs, info = self.env.reset(seed=seed, options=options)
+        for action in (1, 2):
+            obs, _, terminated, truncated, info = self.env.step(action)
+            if terminated or truncated:
+                obs, info = self.env.reset(options=options)
         return obs, info
 
 
@@ -270,7 +309,7 @@ def make_atari(
             "Atari preprocessing needs OpenCV: pip install "
             "opencv-python-headless"
         ) from err
-    env = TimeLimit(env, max_episode_steps=max_episode_steps)
+    env = AgentStepLimit(env, max_episode_steps=max_episode_steps)
     env = RecordEpisodeStatistics(env)
     if not for_eval:
         env = EpisodicLife(env)
