@@ -10,14 +10,45 @@ back onto them.
 from __future__ import annotations
 
 import math
+import weakref
 
 import torch
 from torch import Tensor
 
-from rlteach.errors import require
+from rlteach.errors import RLTeachError, require
 from rlteach.targets import _check_gamma, _check_shape
 
 __all__ = ["categorical_projection", "support"]
+
+# The last support found valid and its version counter: agents pass the
+# same tensor at every update, so the check runs once, not per batch.
+_valid_support: tuple[weakref.ref, int] | None = None
+
+
+def _check_support(z: Tensor) -> None:
+    """Refuse a support that is not [N >= 2], finite, increasing and
+    evenly spaced (what the projection's index arithmetic assumes)."""
+    global _valid_support
+    seen = _valid_support
+    if seen is not None and seen[0]() is z and seen[1] == z._version:
+        return
+    require(
+        z.dim() == 1 and z.shape[0] >= 2,
+        f"support must be [N] with N >= 2, got {tuple(z.shape)}",
+    )
+    with torch.no_grad():
+        gaps = z[1:] - z[:-1]
+        step = (z[-1] - z[0]) / (z.shape[0] - 1)
+        ok = torch.isfinite(z).all() & (step > 0)
+        ok &= ((gaps - step).abs() <= 1e-3 * step.abs()).all()
+    if not bool(ok):
+        atoms = ", ".join(f"{v:.4g}" for v in z[:8].tolist())
+        raise RLTeachError(
+            "support must be finite, increasing and evenly spaced, as "
+            f"support(v_min, v_max, n_atoms) makes it; got [{atoms}"
+            + (", ...]" if z.shape[0] > 8 else "]")
+        )
+    _valid_support = (weakref.ref(z), z._version)
 
 
 def support(v_min: float, v_max: float, n_atoms: int) -> Tensor:
@@ -90,7 +121,8 @@ def categorical_projection(
         :math:`\gamma`, or the per-sample :math:`\gamma^k` of n-step
         windows.
     support : Tensor [N]
-        Evenly spaced atoms from :func:`support`.
+        Evenly spaced, increasing atoms from :func:`support` (anything else
+        raises :class:`~rlteach.errors.RLTeachError`).
 
     Returns
     -------
@@ -117,10 +149,7 @@ def categorical_projection(
 
     Book: eq-c51-projection
     """
-    require(
-        support.dim() == 1 and support.shape[0] >= 2,
-        f"support must be [N] with N >= 2, got {tuple(support.shape)}",
-    )
+    _check_support(support)
     batch, n = next_probs.shape[0], support.shape[0]
     _check_shape(next_probs, (batch, n), "next_probs")
     _check_shape(rewards, (batch,), "rewards")

@@ -204,9 +204,33 @@ class SumTree:
         skipped. A value at or (by rounding) above a node's mass is pulled
         just below it, so a descent never enters a subtree of zero mass and
         a zero-priority leaf is never returned.
+
+        Raises :class:`RLTeachError` when the tree is empty (total 0) or a
+        value lies outside :math:`[0, \text{total}]` (or is NaN).
+        :meth:`sample`, whose values lie inside by construction, skips
+        these checks.
         """
         u = np.asarray(values, dtype=np.float64).reshape(-1)
         cum = np.cumsum(self._sums[0])
+        require(
+            cum[-1] > 0,
+            "find on an empty sum tree (every priority is 0): set some "
+            "priorities first",
+        )
+        # `total` and the running sum may differ by rounding: a relative
+        # slack of 1e-9 lets a value equal to either pass
+        top = cum[-1] * (1.0 + 1e-9)
+        if u.size and not (u.min() >= 0.0 and u.max() <= top):  # NaN too
+            bad = u[~((u >= 0.0) & (u <= top))][0]
+            raise RLTeachError(
+                f"find values must lie in [0, total] = [0, {cum[-1]!r}]; "
+                f"got {bad!r}"
+            )
+        return self._descend(u, cum)
+
+    def _descend(self, u: np.ndarray, cum: np.ndarray) -> np.ndarray:
+        """:meth:`find` without its checks (``cum``: the top level's
+        running sum)."""
         u = np.minimum(u, np.nextafter(cum[-1], 0.0))
         node = np.searchsorted(cum, u, side="right")
         u = u - np.where(node > 0, cum[node - 1], 0.0)
@@ -242,7 +266,7 @@ class SumTree:
         )
         segment = total / batch_size
         u = (np.arange(batch_size) + rng.random(batch_size)) * segment
-        return self.find(u)
+        return self._descend(u, np.cumsum(self._sums[0]))
 
     def state_dict(self) -> dict[str, Any]:
         """Capacity, fan-out and the two flat trees (as tensors)."""

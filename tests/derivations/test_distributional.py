@@ -234,3 +234,30 @@ def test_eq_c51_projection_rejects_bad_input():
         categorical_projection(p, torch.zeros(2, 1), d, 0.9, z)
     with pytest.raises(RLTeachError, match="support"):
         categorical_projection(p, r, d, 0.9, z.view(1, 3))
+
+
+@pytest.mark.parametrize(
+    "atoms",
+    [
+        [1.0, 0.0, -1.0],  # decreasing
+        [-1.0, 0.5, 1.0],  # uneven
+        [0.0, 0.0, 0.0],  # not increasing
+        [-1.0, float("nan"), 1.0],
+    ],
+    ids=["decreasing", "uneven", "flat", "nan"],
+)
+def test_eq_c51_projection_rejects_bad_support(atoms):
+    p = torch.full((2, 3), 1 / 3)
+    r, d = torch.zeros(2), torch.zeros(2)
+    with pytest.raises(RLTeachError, match="evenly spaced"):
+        categorical_projection(p, r, d, 0.9, torch.tensor(atoms))
+
+
+def test_eq_c51_projection_rechecks_a_support_changed_in_place():
+    z = support(-1.0, 1.0, 3)
+    p = torch.full((2, 3), 1 / 3)
+    r, d = torch.zeros(2), torch.zeros(2)
+    categorical_projection(p, r, d, 0.9, z)  # valid: remembered
+    z[1] = 0.5
+    with pytest.raises(RLTeachError, match="evenly spaced"):
+        categorical_projection(p, r, d, 0.9, z)

@@ -221,6 +221,17 @@ def test_eq_per_priority_sum_tree_levels_by_fanout():
         view[0] = 1.0  # read-only
 
 
+def test_eq_per_priority_sum_tree_find_rejects_values_outside():
+    tree = SumTree(8)
+    with pytest.raises(RLTeachError, match="empty sum tree"):
+        tree.find([0.0])
+    tree.update(np.arange(4), [1.0, 2.0, 0.5, 0.25])  # total 3.75
+    assert tree.find([0.0, 3.75]).tolist() == [0, 3]  # both ends allowed
+    for bad in (-0.1, 3.76, np.nan, np.inf):
+        with pytest.raises(RLTeachError, match=r"\[0, total\]"):
+            tree.find([1.0, bad])
+
+
 def test_eq_per_priority_sum_tree_duplicate_index_keeps_last():
     tree = SumTree(4)
     tree.update([3, 3, 1, 3], [1.0, 5.0, 2.0, 7.0])
