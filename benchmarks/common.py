@@ -348,6 +348,12 @@ def result(
     }
 
 
+def repo_path(path: str | Path) -> str:
+    """``path`` relative to the repository, in POSIX form: what records
+    store, never an absolute path of the machine that ran them."""
+    return Path(os.path.relpath(Path(path).resolve(), REPO)).as_posix()
+
+
 def write_json(record: dict[str, Any], out_dir: Path | None = None) -> Path:
     """Write ``<out_dir>/<benchmark>.json`` atomically; return its path."""
     out_dir = Path(out_dir or RESULTS)
@@ -363,5 +369,5 @@ def _jsonable(x: Any) -> Any:
     if isinstance(x, np.generic):
         return x.item()
     if isinstance(x, Path):
-        return str(x)
+        return repo_path(x)
     raise TypeError(f"not JSON serialisable: {type(x).__name__}")

@@ -157,7 +157,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             run_render(root, size, out)
             summary["benchmarks"][name] = {
                 "seconds": round(time.perf_counter() - t, 1),
-                "json": str(out / "render.json"),
+                "json": common.repo_path(out / "render.json"),
             }
             continue
         try:
@@ -176,7 +176,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             "seconds": record["seconds"],
             "load_average": record["load_average"],
             "targets": record["targets"],
-            "json": str(path),
+            "json": common.repo_path(path),
         }
     summary["seconds"] = round(time.perf_counter() - t0, 1)
     rows = [

@@ -57,6 +57,37 @@ def run_cli(tmp_path, only):
     return out
 
 
+def _strings(value):
+    if isinstance(value, dict):
+        for v in value.values():
+            yield from _strings(v)
+    elif isinstance(value, list):
+        for v in value:
+            yield from _strings(v)
+    elif isinstance(value, str):
+        yield value
+
+
+def test_committed_records_hold_no_absolute_paths():
+    records = sorted((common.REPO / "results" / "bench").glob("*.json"))
+    assert records
+    for path in records:
+        for text in _strings(json.loads(path.read_text())):
+            assert not text.startswith(("/", "~", "\\")), (path, text)
+            assert str(common.REPO) not in text, (path, text)
+    summary = json.loads((records[0].parent / "summary.json").read_text())
+    for entry in summary["benchmarks"].values():
+        assert (common.REPO / entry["json"]).is_file()
+
+
+def test_repo_path_is_relative():
+    assert common.repo_path(common.REPO / "results" / "x.json") == (
+        "results/x.json"
+    )
+    assert common.repo_path("/tmp/x.json").endswith("tmp/x.json")
+    assert not common.repo_path("/tmp/x.json").startswith("/")
+
+
 def test_select_and_errors():
     assert bench.select(None) == list(bench.BENCHMARKS)
     assert bench.select("per, c51,per") == ["per", "c51"]
@@ -127,6 +158,12 @@ def test_fast_benchmarks_write_records(tmp_path):
     assert book["pytest"]["seconds"] is None  # not run at the tiny size
     summary = json.loads((out / "summary.json").read_text())
     assert set(summary["benchmarks"]) == {"c51", "per", "book"}
+    for name, entry in summary["benchmarks"].items():
+        # relative to the repository, wherever the records were written
+        assert not entry["json"].startswith("/")
+        assert (common.REPO / entry["json"]).resolve() == (
+            out / f"{name}.json"
+        ).resolve()
 
 
 def test_replay_memory_record(tmp_path):
