@@ -156,6 +156,7 @@ def test_resume_continues_exactly(tmp_path):
         prioritized=True,
         noisy=True,
         n_step=2,
+        eval_epsilon=0.1,  # the evaluation stream too
     )
     full = dqn.train(tiny(tmp_path / "a", **common))
     # The same run, interrupted near step 300 and resumed to the end.

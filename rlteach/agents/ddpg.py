@@ -54,6 +54,7 @@ from rlteach.training.checkpoint import (
     set_generator_state,
 )
 from rlteach.training.run import RunRecord
+from rlteach.training.seeding import seed_streams
 
 ALGOS = ("ddpg", "td3")
 
@@ -189,7 +190,7 @@ class DDPGAgent:
             if self.td3
             else ["critic_loss", "actor_loss", "q_mean"]
         )
-        self.rng = np.random.default_rng(cfg.seed)
+        self.rng = seed_streams(cfg.seed).agent_rng()  # exploration
         self.gradient_steps = 0
         self._actor_loss = torch.zeros((), device=self.device)
 

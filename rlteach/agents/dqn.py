@@ -43,7 +43,7 @@ from rlteach.training.checkpoint import (
     set_generator_state,
     set_rng_state,
 )
-from rlteach.training.evaluate import evaluate
+from rlteach.training.evaluate import evaluate_episodes
 from rlteach.training.progress import postfix, progress_bar
 from rlteach.training.run import (
     CSVLogger,
@@ -55,6 +55,7 @@ from rlteach.training.run import (
     tensorboard_writer,
     truncate_log,
 )
+from rlteach.training.seeding import seed_streams
 
 ALGO = "dqn"
 LOG_FIELDS = [
@@ -63,6 +64,7 @@ LOG_FIELDS = [
     "episode_return",
     "eval_mean",
     "eval_std",
+    "eval_cut",
     "loss",
     "q_mean",
     "epsilon",
@@ -84,7 +86,9 @@ class DQNConfig:
     """Gymnasium id: Atari (``PongNoFrameskip-v4``, ``ALE/Pong-v5``) or a
     vector task with discrete actions (``CartPole-v1``, ``Acrobot-v1``)."""
     seed: int = 0
-    """Seeds the networks, exploration, replay sampling and env resets."""
+    """Seeds the networks, and (as independent streams,
+    :func:`~rlteach.training.seeding.seed_streams`) env resets,
+    exploration, replay sampling and evaluation."""
     total_steps: int = 500_000
     """Environment steps (agent decisions; 4 frames each on Atari)."""
 
@@ -165,9 +169,17 @@ class DQNConfig:
     eval_every: int = 10_000
     """Env steps between evaluations (the seed's protocol)."""
     eval_episodes: int = 10
-    """Episodes per evaluation, greedy actions, unclipped full games."""
-    eval_max_steps: int | None = None
-    """Cap on steps per evaluation episode (None: play it out)."""
+    """Episodes per evaluation, unclipped full games."""
+    eval_epsilon: float = 0.0
+    """Probability of a random action in evaluation. The seed tests "the
+    model" and names no epsilon: 0, greedy play. Nature DQN used 0.05,
+    Dopamine and Rainbow 0.001."""
+    eval_max_steps: int | None = 4_500
+    """Cap on agent steps per evaluation episode: Nature DQN's 5 minutes
+    of play (18,000 frames). A greedy policy can stall (Breakout waits for
+    FIRE after a lost life) until the 27,000-step time limit; a cut
+    episode is counted in the log's ``eval_cut``. None: play to the env's
+    time limit."""
     stop_return: float | None = None
     """End the run (as finished) at the first evaluation whose mean return
     reaches this (None: always run ``total_steps``)."""
@@ -222,6 +234,14 @@ class DQNConfig:
             f"conv_init must be 'uniform' or 'normal', got {self.conv_init!r}",
         )
         require(self.eval_every >= 1, "eval_every must be >= 1")
+        require(
+            0.0 <= self.eval_epsilon <= 1.0,
+            f"eval_epsilon must be in [0, 1], got {self.eval_epsilon}",
+        )
+        require(
+            self.eval_max_steps is None or self.eval_max_steps >= 1,
+            f"eval_max_steps must be >= 1 or None, got {self.eval_max_steps}",
+        )
         return self
 
     def variant_tag(self) -> str:
@@ -375,7 +395,7 @@ class DQNAgent:
             if cfg.distributional
             else None
         )
-        self.rng = np.random.default_rng(cfg.seed)
+        self.rng = seed_streams(cfg.seed).agent_rng()  # exploration
         self.gradient_steps = 0
 
     def _build(self, obs_shape: tuple) -> QNetwork:
@@ -544,7 +564,7 @@ def make_replay(cfg: DQNConfig, obs_space, atari: bool):
             stack=obs_space.shape[0],
             n_step=cfg.n_step,
             gamma=cfg.gamma,
-            seed=cfg.seed,
+            seed=seed_streams(cfg.seed).replay,
         )
     else:
         storage = UniformReplay(
@@ -555,7 +575,7 @@ def make_replay(cfg: DQNConfig, obs_space, atari: bool):
             action_dtype=np.int64,
             n_step=cfg.n_step,
             gamma=cfg.gamma,
-            seed=cfg.seed,
+            seed=seed_streams(cfg.seed).replay,
         )
     if not cfg.prioritized:
         return storage
@@ -584,13 +604,16 @@ def train(
     cfg.validate()
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
+    streams = seed_streams(cfg.seed)
     env = make_env(
-        cfg.env_id, seed=cfg.seed, max_episode_steps=cfg.max_episode_steps
+        cfg.env_id,
+        seed=streams.env_seed,
+        max_episode_steps=cfg.max_episode_steps,
     )
     check_discrete(env, "DQN")
     eval_env = make_env(
         cfg.env_id,
-        seed=cfg.seed + 10_000,
+        seed=streams.eval_seed,
         for_eval=True,
         max_episode_steps=cfg.max_episode_steps,
     )
@@ -650,7 +673,7 @@ def train(
     def greedy(o: np.ndarray) -> int:
         return agent.act(o, explore=False)
 
-    obs, _ = env.reset(seed=episode_seed(cfg.seed, episode))
+    obs, _ = env.reset(seed=episode_seed(streams.env_seed, episode))
     ep_return, recent = 0.0, deque(maxlen=20)
     metrics = UpdateMetrics()
     next_ckpt = (step // cfg.checkpoint_every + 1) * cfg.checkpoint_every
@@ -706,7 +729,7 @@ def train(
                 if "loss" in row:
                     tb.add_scalar("train/loss", row["loss"], step)
             bar.set_postfix(postfix(float(np.mean(recent)), speed))
-            obs, _ = env.reset(seed=episode_seed(cfg.seed, episode))
+            obs, _ = env.reset(seed=episode_seed(streams.env_seed, episode))
             ep_return = 0.0
             # Checkpoints are taken at episode boundaries only: a resumed
             # run then starts with a freshly seeded reset, exactly as the
@@ -714,20 +737,24 @@ def train(
             checkpoint_due = step >= next_ckpt
 
         if cfg.eval_episodes and step % cfg.eval_every == 0:
-            mean, std, _ = evaluate(
+            result = evaluate_episodes(
                 eval_env,
                 greedy,
                 cfg.eval_episodes,
-                seed=cfg.seed + 10_000,
+                seed=streams.eval_seed,
                 max_steps=cfg.eval_max_steps,
+                epsilon=cfg.eval_epsilon,
+                rng=streams.eval_rng(),
             )
+            mean = result.mean
             eval_steps.append(step)
             eval_means.append(mean)
             row = dict(
                 step=step,
                 episode=episode,
                 eval_mean=mean,
-                eval_std=std,
+                eval_std=result.std,
+                eval_cut=result.n_cut,
                 epsilon=eps,
             )
             row.update(metrics.pop())  # Atari episodes can outlast eval_every

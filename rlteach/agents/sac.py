@@ -60,7 +60,7 @@ from rlteach.training.checkpoint import (
     set_generator_state,
     set_rng_state,
 )
-from rlteach.training.evaluate import evaluate
+from rlteach.training.evaluate import evaluate_episodes
 from rlteach.training.progress import postfix, progress_bar
 from rlteach.training.run import (
     CSVLogger,
@@ -72,6 +72,7 @@ from rlteach.training.run import (
     tensorboard_writer,
     truncate_log,
 )
+from rlteach.training.seeding import seed_streams
 
 ALGO = "sac"
 
@@ -84,6 +85,7 @@ BASE_LOG_FIELDS = [
     "episode_length",
     "eval_mean",
     "eval_std",
+    "eval_cut",
     "gradient_steps",
     "steps_per_sec",
 ]
@@ -104,8 +106,9 @@ class OffPolicyConfig:
     ``InvertedPendulum-v5``). The seed used the ``-v2`` MuJoCo tasks, which
     need the retired mujoco-py; ``-v5`` is their maintained successor."""
     seed: int = 0
-    """Seeds the networks, the exploration noise, replay sampling and
-    resets."""
+    """Seeds the networks, and (as independent streams,
+    :func:`~rlteach.training.seeding.seed_streams`) env resets, the
+    exploration noise, replay sampling and evaluation."""
     total_steps: int = 1_000_000
     """Environment steps."""
 
@@ -152,7 +155,8 @@ class OffPolicyConfig:
     """Episodes per evaluation, acting without exploration (SAC: the
     mean action)."""
     eval_max_steps: int | None = None
-    """Cap on steps per evaluation episode (None: play it out)."""
+    """Cap on steps per evaluation episode (None: play to the env's time
+    limit); a cut episode is counted in the log's ``eval_cut``."""
     stop_return: float | None = None
     """End the run at the first evaluation whose mean return reaches this
     (None: always run ``total_steps``)."""
@@ -400,7 +404,7 @@ class SACAgent:
         self.target_entropy = float(
             -act_dim if cfg.target_entropy is None else cfg.target_entropy
         )
-        self.rng = np.random.default_rng(cfg.seed)
+        self.rng = seed_streams(cfg.seed).agent_rng()  # exploration
         self.gradient_steps = 0
 
     @property
@@ -568,8 +572,11 @@ def env_action(action: np.ndarray, low: np.ndarray, high: np.ndarray):
 
 def make_env_pair(cfg: Any, algo: str):
     """Training and evaluation envs, refusing non-Box action spaces."""
+    streams = seed_streams(cfg.seed)
     env = make_env(
-        cfg.env_id, seed=cfg.seed, max_episode_steps=cfg.max_episode_steps
+        cfg.env_id,
+        seed=streams.env_seed,
+        max_episode_steps=cfg.max_episode_steps,
     )
     try:
         check_box(env, algo)
@@ -588,7 +595,7 @@ def make_env_pair(cfg: Any, algo: str):
         raise
     eval_env = make_env(
         cfg.env_id,
-        seed=cfg.seed + 10_000,
+        seed=streams.eval_seed,
         for_eval=True,
         max_episode_steps=cfg.max_episode_steps,
     )
@@ -605,7 +612,7 @@ def make_replay(cfg: Any, obs_dim: int, act_dim: int) -> UniformReplay:
         action_dtype=np.float32,
         n_step=cfg.n_step,
         gamma=cfg.gamma,
-        seed=cfg.seed,
+        seed=seed_streams(cfg.seed).replay,
     )
 
 
@@ -665,6 +672,7 @@ def train_loop(
     excluded.
     """
     replay = make_replay(cfg, agent.obs_dim, agent.act_dim)
+    streams = seed_streams(cfg.seed)
     run = RunDir(default_run_dir(algo, cfg))
     step, episode = 0, 0
     eval_steps: list[int] = []
@@ -720,23 +728,30 @@ def train_loop(
     def run_eval() -> float:
         nonlocal eval_seconds
         t = time.perf_counter()
-        mean, std, _ = evaluate(
+        result = evaluate_episodes(
             eval_env,
             lambda o: agent.act(o, explore=False),
             cfg.eval_episodes,
-            seed=cfg.seed + 10_000,
+            seed=streams.eval_seed,
             max_steps=cfg.eval_max_steps,
         )
+        mean = result.mean
         eval_seconds += time.perf_counter() - t
         eval_steps.append(step)
         eval_means.append(mean)
-        log.log(step=step, episode=episode, eval_mean=mean, eval_std=std)
+        log.log(
+            step=step,
+            episode=episode,
+            eval_mean=mean,
+            eval_std=result.std,
+            eval_cut=result.n_cut,
+        )
         if tb is not None:
             tb.add_scalar("eval/mean_return", mean, step)
         bar.set_postfix({**postfix(mean, speed), "eval": f"{mean:.1f}"})
         return mean
 
-    obs, _ = env.reset(seed=episode_seed(cfg.seed, episode))
+    obs, _ = env.reset(seed=episode_seed(streams.env_seed, episode))
     ep_return, ep_length, recent = 0.0, 0, deque(maxlen=20)
     n_metrics = len(agent.metric_names)
     metric_sum = torch.zeros(n_metrics, device=agent.device)
@@ -799,7 +814,7 @@ def train_loop(
                 solved = (
                     cfg.stop_return is not None and mean >= cfg.stop_return
                 )
-            obs, _ = env.reset(seed=episode_seed(cfg.seed, episode))
+            obs, _ = env.reset(seed=episode_seed(streams.env_seed, episode))
             ep_return, ep_length = 0.0, 0
             # Checkpoints are taken at episode boundaries only, so that a
             # resumed run starts with the same seeded reset.

@@ -121,7 +121,11 @@ class RingReplay:
     _scalar_names: tuple[str, ...] = ()
 
     def __init__(
-        self, capacity: int, n_step: int, gamma: float, seed: int
+        self,
+        capacity: int,
+        n_step: int,
+        gamma: float,
+        seed: int | np.random.SeedSequence,
     ) -> None:
         require(
             isinstance(capacity, int | np.integer) and capacity >= 2,

@@ -77,8 +77,9 @@ class FrameReplay(RingReplay):
         :math:`n`, steps per return.
     gamma : float
         :math:`\gamma`.
-    seed : int
-        Seed of the sampling generator.
+    seed : int or numpy.random.SeedSequence
+        Seed of the sampling generator (the agents pass their run's
+        replay stream, :func:`~rlteach.training.seeding.seed_streams`).
 
     Notes
     -----
@@ -105,7 +106,7 @@ class FrameReplay(RingReplay):
         stack: int = 4,
         n_step: int = 1,
         gamma: float = 0.99,
-        seed: int = 0,
+        seed: int | np.random.SeedSequence = 0,
     ) -> None:
         super().__init__(capacity, n_step, gamma, seed)
         require(

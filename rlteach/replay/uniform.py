@@ -52,8 +52,9 @@ class UniformReplay(RingReplay):
         :math:`n`, steps per return (1 for one-step TD).
     gamma : float
         :math:`\gamma`, used for the n-step return and discount.
-    seed : int
-        Seed of the sampling generator.
+    seed : int or numpy.random.SeedSequence
+        Seed of the sampling generator (the agents pass their run's
+        replay stream, :func:`~rlteach.training.seeding.seed_streams`).
 
     Notes
     -----
@@ -74,7 +75,7 @@ class UniformReplay(RingReplay):
         action_dtype: Any,
         n_step: int = 1,
         gamma: float = 0.99,
-        seed: int = 0,
+        seed: int | np.random.SeedSequence = 0,
     ) -> None:
         super().__init__(capacity, n_step, gamma, seed)
         self.obs_shape = tuple(int(d) for d in obs_shape)
