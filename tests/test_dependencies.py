@@ -103,16 +103,24 @@ def imports(source: str) -> list[tuple[str, bool]]:
 
 
 def cell_source(markdown: str) -> str:
-    """The code cells of a MyST notebook, magics and shell lines dropped."""
+    """The code cells of a MyST notebook: cell options (``:tags: ...`` or
+    a ``---`` YAML block at the top of a cell), magics and shell lines
+    dropped."""
     cells = []
     for body in CELL.findall(markdown):
-        lines = [
-            line
-            for line in body.splitlines()
-            if not line.lstrip().startswith(("%", "!", "#|"))
-            and not line.startswith("---")
-        ]
-        cells.append("\n".join(lines))
+        lines = body.splitlines()
+        if lines and lines[0].strip() == "---":
+            end = lines.index("---", 1) if "---" in lines[1:] else 0
+            lines = lines[end + 1 :]
+        while lines and re.match(r"^:[\w-]+:", lines[0]):
+            lines = lines[1:]
+        cells.append(
+            "\n".join(
+                line
+                for line in lines
+                if not line.lstrip().startswith(("%", "!"))
+            )
+        )
     return "\n\n".join(cells)
 
 
@@ -188,8 +196,10 @@ def test_the_scan_sees_imports_in_functions_and_cells():
     cells = cell_source(
         "text\n```{code-cell} ipython3\n%matplotlib inline\n"
         "import numpy as np\n```\nmore\n```python\nimport nope\n```\n"
+        "```{code-cell} ipython3\n:tags: [remove-input]\n\nimport os\n```\n"
+        "```{code-cell} ipython3\n---\ntags: [x]\n---\nimport re\n```\n"
     )
-    assert [m for m, _ in imports(cells)] == ["numpy"]
+    assert [m for m, _ in imports(cells)] == ["numpy", "os", "re"]
     chapter_modules = {
         m for _, p, s, _ in parts() if p.suffix == ".md" for m, _ in imports(s)
     }
