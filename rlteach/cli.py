@@ -33,6 +33,7 @@ commands:
   book           execute the chapters and build the HTML book
   assign         build or grade the classroom assignments
   bench          run the speed and memory benchmarks
+  sweep FILE     run a sweep file's grid of runs on Ray (experiments/)
 
 examples:
   rlteach train dqn --preset cartpole
@@ -40,6 +41,7 @@ examples:
   rlteach train sac --env Hopper-v5 --preset seed --alpha auto
   rlteach eval runs/dqn-CartPole-v1-nature-s0 --episodes 10
   rlteach render runs/dqn-CartPole-v1-nature-s0 --out cartpole.mp4
+  rlteach sweep experiments/seed_sac.toml --only env=Hopper-v5 --dry-run
 """
 
 
@@ -210,6 +212,7 @@ COMMANDS = {
     "book": lambda argv: _delegate("rlteach.book", argv),
     "assign": lambda argv: _delegate("rlteach.assign", argv),
     "bench": lambda argv: _delegate("rlteach.bench", argv),
+    "sweep": lambda argv: _delegate("rlteach.sweep", argv),
 }
 
 

@@ -1,0 +1,970 @@
+"""``rlteach sweep``: run a grid of experiments from a sweep file on Ray.
+
+A sweep file (TOML, ``experiments/*.toml``) lists entries; each entry is
+one configuration (algo, env, preset, variant, overrides, budget) trained
+for several seeds. Run ``<entry name>-s<seed>`` trains into
+``results/<run>/``, the folder the book's "At full scale" cells read.
+
+Ray does the distributed work: it places each run on a node with the CPUs
+and memory the run reserves, retries a task whose worker died
+(``max_retries``), and carries the small files of a finished run back to
+the driver in the task's return value when the nodes do not share a
+filesystem. This module adds what is specific to rlteach: building and
+validating each run's config, the state of each run folder (done,
+partial, not started), resuming a partial run from its checkpoint, and
+the cost estimate of ``--dry-run``.
+
+Without ``--address`` (and without ``RAY_ADDRESS``) Ray starts inside the
+command on this machine; with it, the command joins that cluster.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import fnmatch
+import hashlib
+import importlib
+import json
+import math
+import os
+import platform
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import tomllib
+import uuid
+from pathlib import Path
+from typing import Any
+
+from rlteach.errors import RLTeachError
+
+# algo -> config module; DDPG and TD3 share one config (``algo`` field).
+ALGO_MODULES = {
+    "dqn": "rlteach.agents.dqn",
+    "sac": "rlteach.agents.sac",
+    "ddpg": "rlteach.agents.ddpg",
+    "td3": "rlteach.agents.ddpg",
+}
+ENTRY_KEYS = {
+    "name": "run name without the seed: runs are <name>-s<seed>",
+    "algo": "dqn, sac, ddpg or td3",
+    "env": "Gymnasium id (DQN presets set their own)",
+    "preset": "the agent's preset",
+    "variant": "DQN variant (nature, double, ..., rainbow)",
+    "overrides": "a table of config fields",
+    "seeds": "a list of integer seeds",
+    "budget": "environment steps (total_steps)",
+    "memory_gb": "memory reserved per run (default: estimated)",
+    "cpus": "CPUs reserved per run (default 1)",
+    "note": "free text",
+}
+FILE_KEYS = {"description", "run"}
+# What a finished run keeps in results/<run>/ (no replay buffers).
+RESULT_FILES = ("config.json", "log.csv", "run.json", "checkpoints/final.pt")
+TOKEN_FILE = ".sweep-token"
+MAX_RETRIES = 3
+GB = 1e9
+
+
+# -- sweep files -------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class RunSpec:
+    """One run of a sweep: an entry and a seed."""
+
+    name: str
+    entry: str
+    algo: str
+    env: str | None
+    preset: str | None
+    variant: str | None
+    seed: int
+    budget: int
+    overrides: tuple[tuple[str, Any], ...]
+    memory_gb: float | None
+    cpus: float
+
+    def config(self) -> Any:
+        """The run's validated config (``run_dir = results/<name>``)."""
+        module = importlib.import_module(ALGO_MODULES[self.algo])
+        kwargs: dict[str, Any] = {}
+        if self.preset is not None:
+            kwargs["preset"] = self.preset
+        if self.variant is not None:
+            kwargs["variant"] = self.variant
+        if self.algo in ("ddpg", "td3"):
+            kwargs["algo"] = self.algo
+        if self.env is not None:
+            kwargs["env_id"] = self.env
+        fields = dict(self.overrides)
+        fields.update(
+            total_steps=self.budget,
+            seed=self.seed,
+            run_dir=f"results/{self.name}",
+        )
+        cfg = module.make_config(**kwargs, **fields)
+        _check_types(cfg, fields, self.entry)
+        try:
+            cfg.validate()
+        except TypeError as exc:
+            raise RLTeachError(
+                f"sweep entry {self.entry!r}: a value has the wrong type "
+                f"({exc})"
+            ) from None
+        return cfg
+
+    def matches(self, only: dict[str, list[str]]) -> bool:
+        values = {
+            "name": self.name,
+            "entry": self.entry,
+            "algo": self.algo,
+            "env": self.env or "",
+            "preset": self.preset or "",
+            "variant": self.variant or "",
+            "seed": str(self.seed),
+            "budget": str(self.budget),
+        }
+        return all(
+            any(fnmatch.fnmatchcase(values[key], p) for p in patterns)
+            for key, patterns in only.items()
+        )
+
+
+def _check_types(cfg: Any, fields: dict, entry: str) -> None:
+    """Refuse an override whose type differs from the field's default."""
+    defaults = {f.name: f for f in dataclasses.fields(cfg)}
+    for key, value in fields.items():
+        current = type(cfg).__dataclass_fields__[key].default
+        if current is None or value is None:
+            continue
+        ok = True
+        if isinstance(current, bool):
+            ok = isinstance(value, bool)
+        elif isinstance(current, int) and not isinstance(current, bool):
+            ok = isinstance(value, int) and not isinstance(value, bool)
+        elif isinstance(current, float):
+            ok = isinstance(value, int | float | str) and not isinstance(
+                value, bool
+            )
+        elif isinstance(current, str):
+            ok = isinstance(value, str)
+        elif isinstance(current, tuple):
+            ok = isinstance(value, tuple)
+        if not ok:
+            raise RLTeachError(
+                f"sweep entry {entry!r}: {key} = {value!r} has the wrong "
+                f"type; {defaults[key].name} takes a "
+                f"{type(current).__name__} like {current!r}"
+            )
+
+
+def _entry_error(path: Path, index: int, name: Any, message: str):
+    what = f"entry {name!r}" if isinstance(name, str) else f"run #{index}"
+    return RLTeachError(f"{path}: {what}: {message}")
+
+
+def load_sweep(path: str | Path) -> list[RunSpec]:
+    """Parse and validate a sweep file; every run's config is built.
+
+    Raises
+    ------
+    RLTeachError
+        For a missing or unparsable file, an unknown key, a bad value or
+        a duplicate run name, naming the entry and the key.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise RLTeachError(
+            f"no such sweep file: {path} (the seed's grid is in "
+            "experiments/seed_dqn.toml and experiments/seed_sac.toml)"
+        )
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise RLTeachError(f"{path} is not valid TOML: {exc}") from None
+    unknown = sorted(set(data) - FILE_KEYS)
+    if unknown:
+        raise RLTeachError(
+            f"{path}: unknown top-level key(s) {', '.join(unknown)}; a "
+            "sweep file has `description` and [[run]] entries"
+        )
+    entries = data.get("run")
+    if not isinstance(entries, list) or not entries:
+        raise RLTeachError(f"{path}: no [[run]] entries")
+    specs: list[RunSpec] = []
+    for i, entry in enumerate(entries, 1):
+        specs.extend(_entry_specs(path, i, entry))
+    seen: set[str] = set()
+    for spec in specs:
+        if spec.name in seen:
+            raise RLTeachError(
+                f"{path}: run name {spec.name!r} appears twice; give the "
+                "entries different names"
+            )
+        seen.add(spec.name)
+    return specs
+
+
+def _entry_specs(path: Path, index: int, entry: dict) -> list[RunSpec]:
+    name = entry.get("name")
+    bad = sorted(set(entry) - set(ENTRY_KEYS))
+    if bad:
+        known = ", ".join(sorted(ENTRY_KEYS))
+        raise _entry_error(
+            path,
+            index,
+            name,
+            f"unknown key(s) {', '.join(bad)}; an entry takes {known}",
+        )
+    for key in ("name", "algo", "seeds", "budget"):
+        if key not in entry:
+            raise _entry_error(
+                path, index, name, f"missing {key} ({ENTRY_KEYS[key]})"
+            )
+    if not isinstance(name, str) or not name.replace("-", "").isalnum():
+        raise _entry_error(
+            path, index, name, "name must be letters, digits and '-'"
+        )
+    algo = entry["algo"]
+    if algo not in ALGO_MODULES:
+        raise _entry_error(
+            path,
+            index,
+            name,
+            f"unknown algo {algo!r}; choose one of {', '.join(ALGO_MODULES)}",
+        )
+    if "variant" in entry and algo != "dqn":
+        raise _entry_error(path, index, name, "variant applies to dqn only")
+    seeds = entry["seeds"]
+    if (
+        not isinstance(seeds, list)
+        or not seeds
+        or not all(isinstance(s, int) and s >= 0 for s in seeds)
+        or len(set(seeds)) != len(seeds)
+    ):
+        raise _entry_error(
+            path,
+            index,
+            name,
+            f"seeds must be a list of distinct integers >= 0, got {seeds!r}",
+        )
+    budget = entry["budget"]
+    if not isinstance(budget, int) or isinstance(budget, bool) or budget < 1:
+        raise _entry_error(
+            path,
+            index,
+            name,
+            f"budget must be an integer number of steps >= 1, got {budget!r}",
+        )
+    overrides = entry.get("overrides", {})
+    if not isinstance(overrides, dict):
+        raise _entry_error(path, index, name, "overrides must be a table")
+    for key in ("total_steps", "seed", "run_dir", "env_id"):
+        if key in overrides:
+            raise _entry_error(
+                path,
+                index,
+                name,
+                f"set {key} through the entry (budget, seeds, name, env), "
+                "not in overrides",
+            )
+    clean = tuple(
+        (k, tuple(v) if isinstance(v, list) else v)
+        for k, v in sorted(overrides.items())
+    )
+    memory_gb = entry.get("memory_gb")
+    if memory_gb is not None and not (
+        isinstance(memory_gb, int | float) and memory_gb > 0
+    ):
+        raise _entry_error(path, index, name, "memory_gb must be > 0")
+    cpus = entry.get("cpus", 1)
+    if not (isinstance(cpus, int | float) and cpus > 0):
+        raise _entry_error(path, index, name, "cpus must be > 0")
+    specs = [
+        RunSpec(
+            name=f"{name}-s{seed}",
+            entry=name,
+            algo=algo,
+            env=entry.get("env"),
+            preset=entry.get("preset"),
+            variant=entry.get("variant"),
+            seed=seed,
+            budget=budget,
+            overrides=clean,
+            memory_gb=None if memory_gb is None else float(memory_gb),
+            cpus=float(cpus),
+        )
+        for seed in seeds
+    ]
+    try:
+        specs[0].config()
+    except RLTeachError as exc:
+        raise _entry_error(path, index, name, str(exc)) from None
+    return specs
+
+
+def parse_only(items: list[str]) -> dict[str, list[str]]:
+    """``["env=Hopper-v5", "seed=0"]`` -> ``{"env": [...], ...}``."""
+    keys = ("name", "entry", "algo", "env", "preset", "variant", "seed")
+    out: dict[str, list[str]] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or key not in keys + ("budget",):
+            raise RLTeachError(
+                f"--only {item!r}: use KEY=VALUE with KEY one of "
+                f"{', '.join(keys)}, budget (VALUE may use * and ?)"
+            )
+        out.setdefault(key, []).append(value)
+    return out
+
+
+# -- the state of run folders -------------------------------------------
+
+
+def run_state(spec: RunSpec, results: Path) -> tuple[str, int]:
+    """``("done", steps)``, ``("partial", step)`` or ``("missing", 0)``.
+
+    Done: ``checkpoints/final.pt`` exists. Partial: a ``last.pt`` to
+    resume from, at the step it holds.
+    """
+    from rlteach.training.checkpoint import load_checkpoint
+
+    folder = results / spec.name
+    final = folder / "checkpoints" / "final.pt"
+    if final.is_file():
+        return "done", int(load_checkpoint(final)["step"])
+    last = folder / "checkpoints" / "last.pt"
+    if last.is_file():
+        return "partial", int(load_checkpoint(last)["step"])
+    return "missing", 0
+
+
+def check_no_conflict(spec: RunSpec, results: Path) -> None:
+    """Refuse a partial run folder written with another config."""
+    from rlteach.training.run import config_to_dict
+
+    folder = results / spec.name
+    if not (folder / "checkpoints" / "last.pt").is_file():
+        return
+    if not (folder / "config.json").is_file():
+        return
+    saved = json.loads((folder / "config.json").read_text())
+    want = json.loads(json.dumps(config_to_dict(spec.config())))
+    if saved != want:
+        diff = sorted(
+            k for k in set(saved) | set(want) if saved.get(k) != want.get(k)
+        )
+        raise RLTeachError(
+            f"{folder} holds a run with another config (differs in "
+            f"{', '.join(diff)}); move that folder away or make the sweep "
+            "entry match it"
+        )
+
+
+# -- cost estimates from results/bench ----------------------------------
+
+
+def _bench(results: Path, name: str) -> dict:
+    for folder in (
+        results / "bench",
+        Path(__file__).parents[1] / "results/bench",
+    ):
+        path = folder / f"{name}.json"
+        if path.is_file():
+            return json.loads(path.read_text())
+    return {}
+
+
+_OBS_DIMS: dict[str, tuple[int, int]] = {}
+
+
+def _dims(env_id: str) -> tuple[int, int]:
+    if env_id not in _OBS_DIMS:
+        from rlteach.envs.make import make_env
+
+        env = make_env(env_id, seed=0)
+        obs = int(math.prod(env.observation_space.shape))
+        act = int(math.prod(env.action_space.shape or (1,)))
+        env.close()
+        _OBS_DIMS[env_id] = (obs, act)
+    return _OBS_DIMS[env_id]
+
+
+@dataclasses.dataclass
+class Cost:
+    cpu_hours: float
+    memory_gb: float
+    basis: str
+
+
+def estimate(spec: RunSpec, results: Path) -> Cost:
+    """CPU-hours and memory of one run from the measured costs.
+
+    Per step: the measured loop cost of ``results/bench/{sac,dqn}.json``
+    (SAC's for DDPG and TD3; DQN nature's, or rainbow's for C51
+    variants), with the gradient part divided by ``train_freq`` using
+    the parts of ``floor.json``. Memory: the replay (7,072 bytes per Atari
+    transition, ``replay.json``; float32 vectors for MuJoCo) plus the
+    process's measured base size. Evaluations are not counted.
+    """
+    from rlteach.envs.make import is_atari
+
+    cfg = spec.config()
+    replay = _bench(results, "replay")
+    base_gb = float(replay.get("rss_gb", {}).get("before", 1.25))
+    if spec.algo == "dqn":
+        rows = {
+            r.get("variant"): r
+            for r in _bench(results, "dqn").get("rows", [])
+            if r.get("case", "").startswith("rlteach")
+        }
+        kind = "rainbow" if cfg.distributional else "nature"
+        loop_ms = float(rows.get(kind, {}).get("cpu_ms_per_step", 27.3))
+        floor = {
+            r.get("key"): r for r in _bench(results, "floor").get("rows", [])
+        }
+        part = floor.get(f"dqn-{kind}", {})
+        acting = sum(
+            float(part.get(k, 0.0))
+            for k in ("env_step_ms", "act_ms", "add_ms")
+        )
+        ms = acting + (loop_ms - acting) / cfg.train_freq
+        basis = f"DQN {kind}, Pong, train_freq {cfg.train_freq}"
+        if is_atari(cfg.env_id):
+            rows = replay.get("rows") or [{}]
+            per = float(rows[0].get("bytes_per_transition", 7072.0))
+            if cfg.prioritized:  # the sum and min trees, measured at 3M
+                with_per = float(replay.get("boxing_3m_with_per_gb", 21.75))
+                per += max(0.0, with_per * GB / 3e6 - per)
+            replay_gb = cfg.buffer_size * per / GB
+        else:
+            obs, _ = _dims(cfg.env_id)
+            replay_gb = cfg.buffer_size * (8 * obs + 16) / GB
+    else:
+        rows = _bench(results, "sac").get("rows", [])
+        ms = next(
+            (
+                float(r["cpu_ms_per_step"])
+                for r in rows
+                if r.get("case") == "rlteach SAC"
+            ),
+            5.55,
+        )
+        ms *= cfg.gradient_steps / cfg.train_freq
+        basis = "SAC seed preset, Hopper-v5"
+        obs, act = _dims(cfg.env_id)
+        replay_gb = cfg.buffer_size * (8 * obs + 4 * act + 6) / GB
+    memory = spec.memory_gb or round(base_gb + replay_gb, 1)
+    return Cost(spec.budget * ms / 1000 / 3600, memory, basis)
+
+
+# -- the task that runs on a Ray worker ---------------------------------
+
+
+def _read_step(log_path: Path) -> int:
+    """The step of the last row of a log.csv (0 when there is none)."""
+    try:
+        with open(log_path, "rb") as f:
+            f.seek(0, os.SEEK_END)
+            f.seek(max(0, f.tell() - 4096))
+            lines = f.read().decode(errors="replace").splitlines()
+        for line in reversed(lines):
+            head = line.split(",", 1)[0]
+            if head.isdigit():
+                return int(head)
+    except OSError:
+        pass
+    return 0
+
+
+def _machine() -> dict:
+    return {
+        "host": socket.gethostname(),
+        "platform": platform.platform(),
+        "cpu": platform.processor() or platform.machine(),
+        "cores": os.cpu_count(),
+    }
+
+
+def _commit(root: Path) -> str | None:
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"],
+            cwd=root,
+            capture_output=True,
+            text=True,
+            timeout=10,
+        )
+        return out.stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+def train_spec(spec: RunSpec, work: Path, progress: Any = None) -> dict:
+    """Train (or resume, or skip) one run inside ``work/results/<name>``.
+
+    Records each attempt (its starting step, host, pid) in the run's
+    ``run.json`` before training, so a retried run shows where it resumed.
+    """
+    import rlteach.training.run as runmod
+    from rlteach.training.checkpoint import load_checkpoint
+
+    os.chdir(work)  # run_dir is results/<name>, relative
+    os.environ["RLTEACH_QUIET"] = "1"
+    folder = work / "results" / spec.name
+    final = folder / "checkpoints" / "final.pt"
+    last = folder / "checkpoints" / "last.pt"
+    info_path = folder / "run.json"
+    info = json.loads(info_path.read_text()) if info_path.is_file() else {}
+    module = importlib.import_module(ALGO_MODULES[spec.algo])
+    cfg = spec.config()
+    if not final.is_file():
+        resume = last.is_file()
+        start = int(load_checkpoint(last)["step"]) if resume else 0
+        info.setdefault("attempts", [])
+        if not resume:
+            info["attempts"] = []
+        info["attempts"].append(
+            {
+                "start_step": start,
+                "host": socket.gethostname(),
+                "pid": os.getpid(),
+                "date": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
+            }
+        )
+        folder.mkdir(parents=True, exist_ok=True)
+        runmod.write_atomic(info_path, json.dumps(info, indent=2).encode())
+        stop = threading.Event()
+
+        def report() -> None:
+            while not stop.wait(1.0):
+                if progress is not None:
+                    progress.report.remote(
+                        spec.name, _read_step(folder / "log.csv")
+                    )
+
+        thread = threading.Thread(target=report, daemon=True)
+        thread.start()
+        t0 = time.perf_counter()
+        try:
+            record = module.train(cfg, resume=resume)
+        finally:
+            stop.set()
+        wall = time.perf_counter() - t0
+        info.update(
+            command=f"rlteach sweep ({spec.entry}, seed {spec.seed})",
+            name=spec.name,
+            steps=record.steps,
+            episodes=record.episodes,
+            final_eval=record.final_eval,
+            best_eval=record.best_eval,
+            eval_steps=record.eval_steps,
+            eval_means=record.eval_means,
+            wall_seconds=round(info.get("wall_seconds", 0.0) + wall, 1),
+            steps_per_second=round(record.steps_per_second, 1),
+            machine=_machine(),
+            device=str(getattr(cfg, "device", "cpu")),
+            date=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+            commit=_commit(Path(__file__).resolve().parent),
+        )
+        runmod.write_atomic(info_path, json.dumps(info, indent=2).encode())
+    if last.is_file() and final.is_file():
+        last.unlink()  # final.pt holds the same, without any replay
+    if progress is not None:
+        progress.report.remote(spec.name, spec.budget)
+    return {"name": spec.name, "steps": info.get("steps", spec.budget)}
+
+
+def _seed_files(spec: RunSpec, results: Path) -> dict[str, bytes]:
+    """The small files of a partial run, sent with a task to a node that
+    does not see this machine's ``results/``."""
+    folder = results / spec.name
+    out = {}
+    for rel in ("config.json", "log.csv", "run.json", "checkpoints/last.pt"):
+        path = folder / rel
+        if path.is_file():
+            out[rel] = path.read_bytes()
+    return out
+
+
+def run_task(
+    specs: list[RunSpec],
+    results: str,
+    token: str,
+    files: dict[str, dict[str, bytes]],
+    progress: Any = None,
+) -> list[dict]:
+    """The body of one Ray task: the seeds of ``specs``, one after another.
+
+    On a node that sees the driver's ``results/`` (the token file
+    matches) it trains there directly. Otherwise it trains in a scratch
+    folder of the node and returns each run's small files (``files`` in
+    each result) for the driver to write: Ray carries them back as the
+    task's return value.
+    """
+    from rlteach.training.run import write_atomic
+
+    root = Path(results)
+    try:
+        shared = (root / TOKEN_FILE).read_text() == token
+    except OSError:
+        shared = False
+    if shared:
+        work = root.parent
+    else:
+        key = hashlib.sha1(results.encode()).hexdigest()[:12]
+        work = Path(tempfile.gettempdir()) / "rlteach-sweep" / key
+    out = []
+    # A batched multi-seed train(cfg, seeds=[...]) takes over here once
+    # the agents have one; until then the seeds run one after another.
+    for spec in specs:
+        folder = work / "results" / spec.name
+        if not shared and not (folder / "checkpoints" / "last.pt").is_file():
+            for rel, data in files.get(spec.name, {}).items():
+                write_atomic(folder / rel, data)
+        result = train_spec(spec, work, progress)
+        result["shared"] = shared
+        if not shared:
+            result["files"] = {
+                rel: (folder / rel).read_bytes()
+                for rel in RESULT_FILES
+                if (folder / rel).is_file()
+            }
+        out.append(result)
+    return out
+
+
+# -- Ray ----------------------------------------------------------------
+
+
+def _import_ray():
+    try:
+        import ray
+    except ModuleNotFoundError:
+        raise RLTeachError(
+            "rlteach sweep needs Ray: pip install -e '.[sweep]'"
+        ) from None
+    return ray
+
+
+def connect(address: str | None, num_cpus: int | None = None) -> bool:
+    """Start Ray here, or join the cluster at ``address``.
+
+    Returns True when this call started Ray (the caller shuts it down).
+    An address that does not answer within 10 s raises RLTeachError.
+    """
+    ray = _import_ray()
+    if ray.is_initialized():
+        return False
+    address = address or os.environ.get("RAY_ADDRESS") or None
+    if address and address not in ("auto", "local"):
+        hostport = address.split("://", 1)[-1]
+        host, _, port = hostport.rpartition(":")
+        if not host or not port.isdigit():
+            raise RLTeachError(
+                f"--address {address!r}: give HOST:PORT of the Ray head "
+                "(printed by `ray start --head`, port 6379 by default)"
+            )
+        try:
+            socket.create_connection((host, int(port)), timeout=10).close()
+        except OSError as exc:
+            raise RLTeachError(
+                f"cannot reach a Ray cluster at {address} ({exc}); start "
+                "one with `ray start --head` on the head machine, or leave "
+                "out --address (and RAY_ADDRESS) to run on this machine"
+            ) from None
+    kwargs: dict[str, Any] = dict(
+        logging_level="ERROR",
+        log_to_driver=False,
+        configure_logging=True,
+    )
+    if address:
+        ray.init(address=address, **kwargs)
+    else:
+        ray.init(num_cpus=num_cpus, include_dashboard=False, **kwargs)
+    return True
+
+
+def node_memory_gb(ray) -> list[float]:
+    """The ``memory`` resource of each alive node, in GB."""
+    return [
+        n["Resources"].get("memory", 0.0) / GB
+        for n in ray.nodes()
+        if n.get("Alive")
+    ]
+
+
+def _progress_actor(ray):
+    @ray.remote(num_cpus=0)
+    class Progress:
+        def __init__(self) -> None:
+            self.steps: dict[str, int] = {}
+
+        def report(self, name: str, step: int) -> None:
+            self.steps[name] = step
+
+        def snapshot(self) -> dict[str, int]:
+            return dict(self.steps)
+
+    return Progress.remote()
+
+
+def execute(
+    specs: list[RunSpec],
+    results: Path,
+    max_parallel: int | None,
+    seeds_per_process: int,
+    echo=print,
+) -> dict[str, list[str]]:
+    """Run ``specs`` on the connected Ray; returns done/failed names."""
+    ray = _import_ray()
+    from tqdm.std import tqdm
+
+    from rlteach.training.run import write_atomic
+
+    results.mkdir(parents=True, exist_ok=True)
+    token = uuid.uuid4().hex
+    write_atomic(results / TOKEN_FILE, token.encode())
+    chunks = _chunks(specs, seeds_per_process)
+    costs = {s.name: estimate(s, results) for s in specs}
+    progress = _progress_actor(ray)
+    task = ray.remote(run_task)
+    pending, running = list(chunks), {}
+    done: list[str] = []
+    failed: list[str] = []
+    limit = max_parallel or len(chunks)
+    bar = tqdm(
+        total=len(specs),
+        desc="runs done",
+        unit="run",
+        dynamic_ncols=True,
+        mininterval=1.0 if sys.stderr.isatty() else 30.0,
+    )
+    try:
+        while pending or running:
+            while pending and len(running) < limit:
+                chunk = pending.pop(0)
+                mem = max(costs[s.name].memory_gb for s in chunk)
+                files = {s.name: _seed_files(s, results) for s in chunk}
+                ref = task.options(
+                    num_cpus=chunk[0].cpus,
+                    memory=int(mem * GB),
+                    max_retries=MAX_RETRIES,
+                    name=f"rlteach {chunk[0].name}",
+                ).remote(chunk, str(results), token, files, progress)
+                running[ref] = chunk
+            ready, _ = ray.wait(list(running), num_returns=1, timeout=2.0)
+            for ref in ready:
+                chunk = running.pop(ref)
+                try:
+                    out = ray.get(ref)
+                except Exception as exc:  # a run's error or a lost node
+                    msg = str(exc).strip().splitlines()[-1][:300]
+                    for s in chunk:
+                        failed.append(f"{s.name}: {msg}")
+                    bar.update(len(chunk))
+                    continue
+                for result in out:
+                    for rel, data in (result.get("files") or {}).items():
+                        write_atomic(results / result["name"] / rel, data)
+                    done.append(result["name"])
+                bar.update(len(chunk))
+            steps = ray.get(progress.snapshot.remote())
+            now = [
+                f"{s.name} {steps.get(s.name, 0):,}/{s.budget:,}"
+                for chunk in running.values()
+                for s in chunk
+                if s.name in steps and s.name not in done
+            ]
+            bar.set_postfix_str("; ".join(now)[:200], refresh=True)
+    finally:
+        bar.close()
+        (results / TOKEN_FILE).unlink(missing_ok=True)
+    return {"done": done, "failed": failed}
+
+
+def _chunks(specs: list[RunSpec], k: int) -> list[list[RunSpec]]:
+    """Seeds of one entry, ``k`` per task."""
+    by_entry: dict[str, list[RunSpec]] = {}
+    for s in specs:
+        by_entry.setdefault(s.entry, []).append(s)
+    out = []
+    for runs in by_entry.values():
+        out.extend(runs[i : i + k] for i in range(0, len(runs), k))
+    return out
+
+
+# -- the command --------------------------------------------------------
+
+
+HELP = """\
+Run the runs of a sweep file (experiments/*.toml) on Ray. Each run
+trains into results/<name>-s<seed>/. Finished runs are skipped; a partial
+run resumes from its checkpoint. Without --address Ray starts on this
+machine; with it (or RAY_ADDRESS) the command joins that cluster.
+"""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="rlteach sweep", description=HELP)
+    p.add_argument("file", help="sweep file, e.g. experiments/seed_sac.toml")
+    p.add_argument(
+        "--only",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="keep runs whose name, entry, algo, env, preset, variant, "
+        "seed or budget matches (glob); repeat a key for 'or'",
+    )
+    p.add_argument(
+        "--dry-run",
+        action="store_true",
+        help="list the runs, their state and estimated cost; run nothing",
+    )
+    p.add_argument(
+        "--address",
+        default=None,
+        help="HOST:PORT of a Ray cluster's head (default: RAY_ADDRESS, "
+        "else start Ray on this machine)",
+    )
+    p.add_argument(
+        "--max-parallel",
+        type=int,
+        default=None,
+        metavar="N",
+        help="at most N tasks at once (default: as many as the CPUs and "
+        "memory reservations allow)",
+    )
+    p.add_argument(
+        "--seeds-per-process",
+        type=int,
+        default=1,
+        metavar="K",
+        help="give K seeds of one entry to one task. Today the task runs "
+        "them one after another (one memory reservation); a batched "
+        "multi-seed train() will take them together",
+    )
+    p.add_argument(
+        "--results",
+        default=None,
+        help="results folder (default: the repository's results/)",
+    )
+    p.add_argument(
+        "--num-cpus",
+        type=int,
+        default=None,
+        help="CPUs of the local Ray (default: all); ignored with --address",
+    )
+    return p
+
+
+def _results_root(arg: str | None) -> Path:
+    if arg:
+        return Path(arg).resolve()
+    from rlteach.book import repo_root
+
+    return repo_root() / "results"
+
+
+def dry_run(specs: list[RunSpec], results: Path, echo=print) -> list[dict]:
+    rows = []
+    for spec in specs:
+        state, step = run_state(spec, results)
+        cost = estimate(spec, results)
+        left = spec.budget - step if state == "partial" else spec.budget
+        hours = 0.0 if state == "done" else cost.cpu_hours * left / spec.budget
+        text = {"done": "done", "missing": "not started"}.get(
+            state, f"partial at step {step:,}"
+        )
+        rows.append(
+            dict(
+                name=spec.name,
+                state=state,
+                step=step,
+                text=text,
+                cpu_hours=hours,
+                memory_gb=cost.memory_gb,
+                budget=spec.budget,
+            )
+        )
+    width = max(len(r["name"]) for r in rows)
+    echo(
+        f"{'run':<{width}}  {'budget':>9}  {'state':<24} "
+        f"{'CPU-h':>7} {'GB':>6}"
+    )
+    for r in rows:
+        echo(
+            f"{r['name']:<{width}}  {r['budget']:>9,}  {r['text']:<24} "
+            f"{r['cpu_hours']:>7.1f} {r['memory_gb']:>6.1f}"
+        )
+    total = sum(r["cpu_hours"] for r in rows)
+    n_done = sum(r["state"] == "done" for r in rows)
+    echo(
+        f"{len(rows)} runs: {n_done} done, "
+        f"{sum(r['state'] == 'partial' for r in rows)} partial, "
+        f"{sum(r['state'] == 'missing' for r in rows)} not started; "
+        f"{total:,.1f} CPU-hours left (one core per run, measured per-step "
+        "costs in results/bench/, evaluations not counted)"
+    )
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.max_parallel is not None and args.max_parallel < 1:
+        raise RLTeachError("--max-parallel must be >= 1")
+    if args.seeds_per_process < 1:
+        raise RLTeachError("--seeds-per-process must be >= 1")
+    only = parse_only(args.only)
+    specs = [s for s in load_sweep(args.file) if s.matches(only)]
+    if not specs:
+        raise RLTeachError(
+            f"no run of {args.file} matches --only {' '.join(args.only)}"
+        )
+    results = _results_root(args.results)
+    if args.dry_run:
+        dry_run(specs, results)
+        return 0
+    todo = []
+    for spec in specs:
+        state, _ = run_state(spec, results)
+        if state == "done":
+            continue
+        check_no_conflict(spec, results)
+        todo.append(spec)
+    print(
+        f"{len(specs)} runs: {len(specs) - len(todo)} done, {len(todo)} to run"
+    )
+    if not todo:
+        return 0
+    started = connect(args.address, args.num_cpus)
+    ray = _import_ray()
+    try:
+        nodes = node_memory_gb(ray)
+        biggest = max(nodes, default=0.0)
+        for spec in todo:
+            need = estimate(spec, results).memory_gb
+            if need > biggest:
+                raise RLTeachError(
+                    f"{spec.name} needs {need:.1f} GB of memory and the "
+                    f"largest machine of this Ray cluster offers "
+                    f"{biggest:.1f} GB: run it on a larger machine, lower "
+                    "buffer_size in its entry, or give that node more with "
+                    "`ray start --memory BYTES` if it really has it"
+                )
+        outcome = execute(
+            todo, results, args.max_parallel, args.seeds_per_process
+        )
+    finally:
+        if started:
+            ray.shutdown()
+    print(f"finished {len(outcome['done'])} runs into {results}")
+    if outcome["failed"]:
+        print("failed:\n  " + "\n  ".join(outcome["failed"]), file=sys.stderr)
+        return 1
+    return 0

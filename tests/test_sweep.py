@@ -1,0 +1,427 @@
+"""rlteach sweep: sweep files, run states, and runs on a local Ray.
+
+The Ray tests share one Ray instance started by this module on 127.0.0.1
+with two CPUs (Ray's start-up is slow); the CLI subprocesses join it with
+--address.
+"""
+
+from __future__ import annotations
+
+import ast
+import builtins
+import csv
+import json
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+import types
+from pathlib import Path
+from unittest import mock
+
+import pytest
+
+from rlteach import cli, sweep
+from rlteach.errors import RLTeachError
+
+ROOT = Path(__file__).resolve().parents[1]
+SWEEP_FILES = sorted((ROOT / "experiments").glob("*.toml"))
+
+TINY = """\
+[[run]]
+name = "dqn-cartpole-tiny"
+algo = "dqn"
+preset = "cartpole"
+overrides = { learning_starts = 100, eval_every = 200, eval_episodes = 1, \
+checkpoint_every = 100, eps_decay_steps = 200 }
+seeds = [0, 1]
+budget = 300
+
+[[run]]
+name = "sac-pendulum-tiny"
+algo = "sac"
+preset = "pendulum"
+overrides = { learning_starts = 100, batch_size = 32, \
+eval_every_episodes = 1, eval_episodes = 1, checkpoint_every = 200 }
+seeds = [0, 1]
+budget = 400
+"""
+
+
+def write(tmp_path: Path, text: str, name: str = "s.toml") -> Path:
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+# -- sweep files ---------------------------------------------------------
+
+
+def test_seed_sweep_files_validate_and_cover_the_seed_grid():
+    assert [p.name for p in SWEEP_FILES] == ["seed_dqn.toml", "seed_sac.toml"]
+    specs = {p.name: sweep.load_sweep(p) for p in SWEEP_FILES}
+    for runs in specs.values():
+        for spec in runs:
+            cfg = spec.config()  # every run, not only each entry's first
+            assert cfg.run_dir == f"results/{spec.name}"
+            assert cfg.total_steps == spec.budget and cfg.seed == spec.seed
+            assert spec.name.endswith(f"-s{spec.seed}")
+    envs = {s.config().env_id for s in specs["seed_dqn.toml"]}
+    assert envs == {"PongNoFrameskip-v4", "BoxingNoFrameskip-v4"}
+    sac = specs["seed_sac.toml"]
+    assert {s.env for s in sac} == {"Hopper-v5", "Ant-v5", "HalfCheetah-v5"}
+    alphas = {s.config().alpha for s in sac if s.algo == "sac"}
+    assert alphas == {0.05, 0.2, 0.5, "auto"}
+    assert {s.algo for s in sac} == {"sac", "ddpg", "td3"}
+    # 3 seeds at 1M steps for the main comparison, 300k for the questions
+    main = [s for s in sac if s.budget == 1_000_000]
+    assert {s.seed for s in main} == {0, 1, 2} and len(main) == 4 * 3 * 3
+    questions = [s for s in sac if s.budget == 300_000]
+    assert questions and all(s.env == "Hopper-v5" for s in questions)
+
+
+def _full_scale_cells(text: str) -> list[str]:
+    """The code cells of a chapter's "At full scale" section."""
+    match = re.search(r"^## At full scale\n(.*?)(?=^## |\Z)", text, re.M | re.S)
+    if not match:
+        return []
+    return re.findall(r"```\{code-cell\}[^\n]*\n(.*?)^```", match.group(1),
+                      re.M | re.S)
+
+
+def chapter_run_names(tmp_path: Path) -> dict[str, set[str]]:
+    """Every run name a chapter's full-scale cells read from results/.
+
+    The cells are executed with ``results_path`` and ``pending`` recording
+    their arguments (and returning folders that do not exist), and
+    plotting replaced by mocks.
+    """
+    import rlteach.book
+    from rlteach.agents import ddpg, dqn, sac
+
+    found: dict[str, set[str]] = {}
+    for chapter in sorted((ROOT / "book").glob("[0-9][0-9]_*.md")):
+        names: set[str] = set()
+
+        def results_path(*parts, must_exist=False, _names=names):
+            _names.add(parts[0])
+            return tmp_path / "absent" / Path(*parts)
+
+        stub_book = types.SimpleNamespace(
+            results_path=results_path, pending=lambda *a, **k: None
+        )
+        for code in _full_scale_cells(chapter.read_text()):
+            if "results" not in code:
+                continue
+            tree = ast.parse(code)
+            loads = {
+                n.id
+                for n in ast.walk(tree)
+                if isinstance(n, ast.Name) and isinstance(n.ctx, ast.Load)
+            }
+            ns: dict = {"__builtins__": builtins}
+            for name in loads - set(dir(builtins)):
+                ns[name] = mock.MagicMock(name=name)
+                if name.lower().endswith("start"):
+                    ns[name] = time.perf_counter()
+            ns.update(
+                book=stub_book,
+                results_path=results_path,
+                pending=stub_book.pending,
+                dqn=dqn,
+                sac=sac,
+                ddpg=ddpg,
+                time=time,
+            )
+            with (
+                mock.patch.object(rlteach.book, "results_path", results_path),
+                mock.patch.object(rlteach.book, "pending", stub_book.pending),
+            ):
+                exec(compile(tree, str(chapter), "exec"), ns)
+        if names:
+            found[chapter.stem] = names
+    return found
+
+
+def test_every_run_name_a_chapter_reads_is_in_a_sweep_file(tmp_path):
+    in_sweeps = {s.name for p in SWEEP_FILES for s in sweep.load_sweep(p)}
+    chapters = chapter_run_names(tmp_path)
+    read = set().union(*chapters.values())
+    # the chapters read both families' runs: the parse found them
+    assert len(chapters) >= 8 and len(read) >= 30
+    assert {"sac-hopper-auto-s0", "dqn-pong-nature-s0"} <= read
+    missing = {
+        chapter: sorted(names - in_sweeps)
+        for chapter, names in chapters.items()
+        if names - in_sweeps
+    }
+    assert not missing, f"runs read by chapters but in no sweep: {missing}"
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("[[run]]\nname='a'\nalgo='sac'\nseeds=[0]\nbudget=10\nbogus=1\n",
+         "unknown key(s) bogus"),
+        ("[[run]]\nname='a'\nalgo='ppo'\nseeds=[0]\nbudget=10\n",
+         "unknown algo 'ppo'"),
+        ("[[run]]\nname='a'\nalgo='sac'\nseeds=[0]\nbudget=0\n",
+         "budget must be"),
+        ("[[run]]\nname='a'\nalgo='sac'\nseeds=[0, 0]\nbudget=10\n",
+         "seeds must be"),
+        ("[[run]]\nname='a'\nalgo='sac'\nseeds=[0]\nbudget=10\n"
+         "overrides={gama=0.9}\n", "unknown SACConfig field(s): gama"),
+        ("[[run]]\nname='a'\nalgo='sac'\nseeds=[0]\nbudget=10\n"
+         "overrides={gamma=2.0}\n", "gamma must be in [0, 1]"),
+        ("[[run]]\nname='a'\nalgo='sac'\nseeds=[0]\nbudget=10\n"
+         "overrides={batch_size='big'}\n", "batch_size = 'big' has the wrong"),
+        ("[[run]]\nname='a'\nalgo='dqn'\npreset='pongg'\nseeds=[0]\n"
+         "budget=10\n", "unknown DQN preset 'pongg'"),
+        ("[[run]]\nname='a'\nalgo='sac'\nseeds=[0]\nbudget=10\n"
+         "[[run]]\nname='a'\nalgo='sac'\nseeds=[0]\nbudget=10\n",
+         "appears twice"),
+        ("runs = 1\n", "unknown top-level key(s) runs"),
+        ("[[run]\n", "not valid TOML"),
+    ],
+)
+def test_bad_sweep_files_give_one_clear_message(tmp_path, capsys, text,
+                                                 message):
+    path = write(tmp_path, text)
+    with pytest.raises(RLTeachError, match=re.escape(message)):
+        sweep.load_sweep(path)
+    assert cli.main(["sweep", str(path), "--dry-run"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and message in err
+    assert "Traceback" not in err
+
+
+def test_missing_sweep_file_and_bad_only(tmp_path, capsys):
+    assert cli.main(["sweep", str(tmp_path / "nope.toml")]) == 2
+    assert "no such sweep file" in capsys.readouterr().err
+    path = write(tmp_path, TINY)
+    assert cli.main(["sweep", str(path), "--only", "colour=red"]) == 2
+    assert "--only 'colour=red'" in capsys.readouterr().err
+    assert cli.main(["sweep", str(path), "--only", "env=Nope-v0"]) == 2
+    assert "no run of" in capsys.readouterr().err
+
+
+def test_only_filters_by_glob_and_repeated_keys_mean_or(tmp_path):
+    specs = sweep.load_sweep(ROOT / "experiments" / "seed_sac.toml")
+    only = sweep.parse_only(["env=Hopper-v5", "name=sac-*", "seed=0",
+                             "seed=2"])
+    kept = [s for s in specs if s.matches(only)]
+    assert kept and all(
+        s.env == "Hopper-v5" and s.algo == "sac" and s.seed in (0, 2)
+        for s in kept
+    )
+    assert len(kept) == 2 * len({s.entry for s in kept})
+
+
+def test_estimates_use_the_measured_costs():
+    specs = {s.name: s for p in SWEEP_FILES for s in sweep.load_sweep(p)}
+    results = ROOT / "results"
+    boxing = sweep.estimate(specs["dqn-boxing-nature-s0"], results)
+    pong = sweep.estimate(specs["dqn-pong-nature-s0"], results)
+    hopper = sweep.estimate(specs["sac-hopper-auto-s0"], results)
+    # 3M Atari transitions at the measured 7,072 bytes each, plus the base
+    assert 21.2 < boxing.memory_gb < 24
+    assert pong.memory_gb < 3 and hopper.memory_gb < 3
+    bench = json.loads((results / "bench" / "sac.json").read_text())
+    ms = next(r["cpu_ms_per_step"] for r in bench["rows"]
+              if r["case"] == "rlteach SAC")
+    assert hopper.cpu_hours == pytest.approx(1e6 * ms / 1000 / 3600)
+    # Boxing trains every 4th step: cheaper per step than Pong
+    assert boxing.cpu_hours / 5e6 < pong.cpu_hours / 5e5
+
+
+# -- runs on Ray ---------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def ray_address():
+    ray = pytest.importorskip("ray")
+    ray.init(
+        num_cpus=2,
+        include_dashboard=False,
+        _node_ip_address="127.0.0.1",
+        logging_level="ERROR",
+        log_to_driver=False,
+    )
+    try:
+        yield ray.get_runtime_context().gcs_address
+    finally:
+        ray.shutdown()
+
+
+def _training_steps(log: Path) -> list[int]:
+    with open(log, newline="") as f:
+        return [int(r["step"]) for r in csv.DictReader(f)
+                if r["episode_return"]]
+
+
+def _eval_steps(log: Path) -> list[int]:
+    with open(log, newline="") as f:
+        return [int(r["step"]) for r in csv.DictReader(f) if r["eval_mean"]]
+
+
+def test_tiny_sweep_end_to_end_then_idempotent(ray_address, tmp_path,
+                                               capsys):
+    path = write(tmp_path, TINY)
+    results = tmp_path / "results"
+    argv = ["sweep", str(path), "--results", str(results)]
+    assert cli.main(argv) == 0
+    names = [s.name for s in sweep.load_sweep(path)]
+    assert len(names) == 4
+    for name in names:
+        folder = results / name
+        for rel in sweep.RESULT_FILES:
+            assert (folder / rel).is_file(), f"{name}: no {rel}"
+        assert not (folder / "checkpoints" / "last.pt").exists()
+        info = json.loads((folder / "run.json").read_text())
+        budget = 300 if name.startswith("dqn") else 400
+        assert info["steps"] == budget and len(info["attempts"]) == 1
+        assert _training_steps(folder / "log.csv")[-1] == budget
+    out = subprocess.run(
+        [sys.executable, "-m", "rlteach.cli", "plot",
+         *[str(results / n) for n in names[2:]],
+         "--out", str(tmp_path / "curve.png")],
+        capture_output=True, text=True, cwd=tmp_path, timeout=120,
+    )
+    assert out.returncode == 0, out.stderr
+    assert (tmp_path / "curve.png").stat().st_size > 1000
+
+    # Running the finished sweep again starts nothing (Ray is not asked).
+    capsys.readouterr()
+    stamps = {n: (results / n / "log.csv").stat().st_mtime_ns for n in names}
+    with mock.patch.object(sweep, "connect", side_effect=AssertionError):
+        assert cli.main(argv) == 0
+    assert "4 runs: 4 done, 0 to run" in capsys.readouterr().out
+    assert stamps == {
+        n: (results / n / "log.csv").stat().st_mtime_ns for n in names
+    }
+
+    # --dry-run: done, partial at its checkpoint's step, not started.
+    import shutil
+
+    from rlteach.agents import dqn
+
+    spec = sweep.load_sweep(path)[1]
+    shutil.rmtree(results / spec.name)
+    os.chdir(tmp_path)
+    try:
+        dqn.train(spec.config(), stop_at=150)
+    finally:
+        os.chdir(ROOT)
+    shutil.rmtree(results / names[3])
+    rows = {r["name"]: r for r in sweep.dry_run(
+        sweep.load_sweep(path), results, echo=lambda *_: None)}
+    step = sweep.run_state(spec, results)[1]
+    assert 150 <= step < 300
+    assert rows[names[0]]["state"] == "done"
+    assert rows[names[1]]["state"] == "partial"
+    assert rows[names[1]]["text"] == f"partial at step {step:,}"
+    assert rows[names[3]]["state"] == "missing"
+    assert rows[names[0]]["cpu_hours"] == 0
+    assert 0 < rows[names[1]]["cpu_hours"] < rows[names[3]]["cpu_hours"]
+    capsys.readouterr()
+    assert cli.main(argv + ["--dry-run"]) == 0
+    out = capsys.readouterr().out
+    assert "4 runs: 2 done, 1 partial, 1 not started" in out
+
+
+def test_a_killed_worker_is_retried_and_its_run_resumes(ray_address,
+                                                         tmp_path):
+    text = TINY.replace("budget = 400", "budget = 1200")
+    text = text.replace("checkpoint_every = 200", "checkpoint_every = 400")
+    path = write(tmp_path, text)
+    results = tmp_path / "results"
+    name = "sac-pendulum-tiny-s0"
+    folder = results / name
+    outcome: dict = {}
+
+    def go():
+        outcome["rc"] = cli.main(["sweep", str(path), "--results",
+                                  str(results), "--only", f"name={name}"])
+
+    thread = threading.Thread(target=go)
+    thread.start()
+    deadline = time.monotonic() + 240
+    killed = None
+    while killed is None and time.monotonic() < deadline:
+        time.sleep(0.2)
+        last = folder / "checkpoints" / "last.pt"
+        if not (last.is_file() and (folder / "run.json").is_file()):
+            continue
+        ckpt_step = sweep.run_state(sweep.load_sweep(path)[2], results)[1]
+        steps = _training_steps(folder / "log.csv")
+        if steps and steps[-1] > ckpt_step:  # rows past the checkpoint
+            info = json.loads((folder / "run.json").read_text())
+            killed = (info["attempts"][-1]["pid"], ckpt_step, steps[-1])
+            os.kill(killed[0], signal.SIGKILL)
+    thread.join(timeout=300)
+    assert killed is not None, "the run never passed its first checkpoint"
+    assert outcome.get("rc") == 0
+    info = json.loads((folder / "run.json").read_text())
+    starts = [a["start_step"] for a in info["attempts"]]
+    # resumed from the checkpoint it had when killed (or a later one
+    # written in the moment before the kill landed)
+    assert len(starts) == 2 and starts[0] == 0
+    assert killed[1] <= starts[1] <= killed[2] and starts[1] > 0
+    assert info["attempts"][1]["pid"] != killed[0]
+    train = _training_steps(folder / "log.csv")
+    evals = _eval_steps(folder / "log.csv")
+    assert train == sorted(set(train)) and train[-1] == 1200
+    assert evals == sorted(set(evals))
+    assert (folder / "checkpoints" / "final.pt").is_file()
+
+
+def test_a_machine_too_small_is_refused_before_anything_starts(
+    ray_address, tmp_path, capsys
+):
+    text = TINY.replace("budget = 300", "budget = 300\nmemory_gb = 100000")
+    path = write(tmp_path, text)
+    results = tmp_path / "results"
+    rc = cli.main(["sweep", str(path), "--results", str(results)])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert "dqn-cartpole-tiny-s0 needs 100000.0 GB" in err
+    assert not any(results.glob("*/log.csv"))
+
+
+def test_an_unreachable_address_fails_fast(tmp_path):
+    with socket.socket() as s:  # a port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    path = write(tmp_path, TINY)
+    t0 = time.monotonic()
+    out = subprocess.run(
+        [sys.executable, "-m", "rlteach.cli", "sweep", str(path),
+         "--results", str(tmp_path / "results"),
+         "--address", f"127.0.0.1:{port}"],
+        capture_output=True, text=True, timeout=60,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+    )
+    assert time.monotonic() - t0 < 30
+    assert out.returncode == 2
+    assert f"cannot reach a Ray cluster at 127.0.0.1:{port}" in out.stderr
+    assert "Traceback" not in out.stderr
+
+
+def test_the_cli_joins_a_running_cluster(ray_address, tmp_path):
+    """`--address` of the running local Ray: the CLI in another process
+    joins it and runs one tiny run there."""
+    path = write(tmp_path, TINY)
+    out = subprocess.run(
+        [sys.executable, "-m", "rlteach.cli", "sweep", str(path),
+         "--results", str(tmp_path / "results"), "--address", ray_address,
+         "--only", "name=dqn-cartpole-tiny-s1"],
+        capture_output=True, text=True, timeout=240,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert (tmp_path / "results" / "dqn-cartpole-tiny-s1" / "checkpoints"
+            / "final.pt").is_file()
