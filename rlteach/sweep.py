@@ -25,6 +25,7 @@ import dataclasses
 import fnmatch
 import hashlib
 import importlib
+import inspect
 import json
 import math
 import os
@@ -505,79 +506,135 @@ def _commit(root: Path) -> str | None:
         return None
 
 
-def train_spec(spec: RunSpec, work: Path, progress: Any = None) -> dict:
-    """Train (or resume, or skip) one run inside ``work/results/<name>``.
-
-    Records each attempt (its starting step, host, pid) in the run's
-    ``run.json`` before training, so a retried run shows where it resumed.
-    """
-    import rlteach.training.run as runmod
+def _begin(spec: RunSpec, folder: Path) -> tuple[dict, bool]:
+    """Record an attempt (its starting step, host, pid) in ``run.json``
+    before training, so a retried run shows where it resumed."""
     from rlteach.training.checkpoint import load_checkpoint
+    from rlteach.training.run import write_atomic
 
-    os.chdir(work)  # run_dir is results/<name>, relative
-    os.environ["RLTEACH_QUIET"] = "1"
-    folder = work / "results" / spec.name
-    final = folder / "checkpoints" / "final.pt"
     last = folder / "checkpoints" / "last.pt"
     info_path = folder / "run.json"
     info = json.loads(info_path.read_text()) if info_path.is_file() else {}
-    module = importlib.import_module(ALGO_MODULES[spec.algo])
+    resume = last.is_file()
+    start = int(load_checkpoint(last)["step"]) if resume else 0
+    if not resume:
+        info = {}
+    info.setdefault("attempts", []).append(
+        {
+            "start_step": start,
+            "host": socket.gethostname(),
+            "pid": os.getpid(),
+            "date": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
+        }
+    )
+    folder.mkdir(parents=True, exist_ok=True)
+    write_atomic(info_path, json.dumps(info, indent=2).encode())
+    return info, resume
+
+
+def _finish(spec: RunSpec, folder: Path, info: dict, record, wall: float):
+    """Write ``run.json``'s final fields; drop ``last.pt`` (``final.pt``
+    holds the same, without any replay)."""
+    from rlteach.training.run import write_atomic
+
     cfg = spec.config()
-    if not final.is_file():
-        resume = last.is_file()
-        start = int(load_checkpoint(last)["step"]) if resume else 0
-        info.setdefault("attempts", [])
-        if not resume:
-            info["attempts"] = []
-        info["attempts"].append(
-            {
-                "start_step": start,
-                "host": socket.gethostname(),
-                "pid": os.getpid(),
-                "date": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
-            }
-        )
-        folder.mkdir(parents=True, exist_ok=True)
-        runmod.write_atomic(info_path, json.dumps(info, indent=2).encode())
-        stop = threading.Event()
+    info.update(
+        command=f"rlteach sweep ({spec.entry}, seed {spec.seed})",
+        name=spec.name,
+        steps=record.steps,
+        episodes=record.episodes,
+        final_eval=record.final_eval,
+        best_eval=record.best_eval,
+        eval_steps=record.eval_steps,
+        eval_means=record.eval_means,
+        wall_seconds=round(info.get("wall_seconds", 0.0) + wall, 1),
+        steps_per_second=round(record.steps_per_second, 1),
+        machine=_machine(),
+        device=str(getattr(cfg, "device", "cpu")),
+        date=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+        commit=_commit(Path(__file__).resolve().parent),
+    )
+    write_atomic(folder / "run.json", json.dumps(info, indent=2).encode())
 
-        def report() -> None:
-            while not stop.wait(1.0):
-                if progress is not None:
-                    progress.report.remote(
-                        spec.name, _read_step(folder / "log.csv")
-                    )
 
-        thread = threading.Thread(target=report, daemon=True)
-        thread.start()
+def _reporter(specs: list[RunSpec], work: Path, progress: Any):
+    """A thread that reports each run's logged step to ``progress``."""
+    stop = threading.Event()
+
+    def report() -> None:
+        while not stop.wait(1.0):
+            for spec in specs:
+                log = work / "results" / spec.name / "log.csv"
+                progress.report.remote(spec.name, _read_step(log))
+
+    if progress is not None:
+        threading.Thread(target=report, daemon=True).start()
+    return stop
+
+
+def batched(module: Any) -> bool:
+    """Whether the agent's ``train`` takes ``seeds=[...]`` (K seeds as
+    one batched computation in one process)."""
+    return "seeds" in inspect.signature(module.train).parameters
+
+
+def train_group(
+    specs: list[RunSpec], work: Path, progress: Any = None
+) -> list[dict]:
+    """Train (or resume, or skip) runs inside ``work/results/<name>``.
+
+    ``specs`` are seeds of one entry. When the agent's ``train`` takes
+    ``seeds`` and the runs to do are all new or all partial, they train
+    together: ``train(cfg, seeds=[...])`` with ``run_dir =
+    results/<entry>``, which writes ``results/<entry>-s<seed>`` per seed.
+    Otherwise they train one after another.
+    """
+    os.chdir(work)  # run_dir is results/<name>, relative
+    os.environ["RLTEACH_QUIET"] = "1"
+    module = importlib.import_module(ALGO_MODULES[specs[0].algo])
+    folders = {s.name: work / "results" / s.name for s in specs}
+    todo = [
+        s
+        for s in specs
+        if not (folders[s.name] / "checkpoints" / "final.pt").is_file()
+    ]
+    states = {
+        (folders[s.name] / "checkpoints" / "last.pt").is_file() for s in todo
+    }
+    together = len(todo) > 1 and len(states) == 1 and batched(module)
+    groups = [todo] if together else [[s] for s in todo]
+    for group in groups:
+        begun = [_begin(s, folders[s.name]) for s in group]
+        resume = begun[0][1]
+        stop = _reporter(group, work, progress)
         t0 = time.perf_counter()
         try:
-            record = module.train(cfg, resume=resume)
+            if together:
+                cfg = dataclasses.replace(
+                    group[0].config(), run_dir=f"results/{group[0].entry}"
+                )
+                out = module.train(
+                    cfg, seeds=[s.seed for s in group], resume=resume
+                )
+                records = list(getattr(out, "records", out))
+            else:
+                records = [module.train(group[0].config(), resume=resume)]
         finally:
             stop.set()
         wall = time.perf_counter() - t0
-        info.update(
-            command=f"rlteach sweep ({spec.entry}, seed {spec.seed})",
-            name=spec.name,
-            steps=record.steps,
-            episodes=record.episodes,
-            final_eval=record.final_eval,
-            best_eval=record.best_eval,
-            eval_steps=record.eval_steps,
-            eval_means=record.eval_means,
-            wall_seconds=round(info.get("wall_seconds", 0.0) + wall, 1),
-            steps_per_second=round(record.steps_per_second, 1),
-            machine=_machine(),
-            device=str(getattr(cfg, "device", "cpu")),
-            date=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
-            commit=_commit(Path(__file__).resolve().parent),
-        )
-        runmod.write_atomic(info_path, json.dumps(info, indent=2).encode())
-    if last.is_file() and final.is_file():
-        last.unlink()  # final.pt holds the same, without any replay
-    if progress is not None:
-        progress.report.remote(spec.name, spec.budget)
-    return {"name": spec.name, "steps": info.get("steps", spec.budget)}
+        for spec, (info, _), record in zip(group, begun, records, strict=True):
+            _finish(spec, folders[spec.name], info, record, wall)
+    results = []
+    for spec in specs:
+        folder = folders[spec.name]
+        if not (folder / "checkpoints" / "final.pt").is_file():
+            raise RuntimeError(f"{spec.name}: training ended without final.pt")
+        (folder / "checkpoints" / "last.pt").unlink(missing_ok=True)
+        if progress is not None:
+            progress.report.remote(spec.name, spec.budget)
+        info = json.loads((folder / "run.json").read_text())
+        results.append({"name": spec.name, "steps": info.get("steps")})
+    return results
 
 
 def _seed_files(spec: RunSpec, results: Path) -> dict[str, bytes]:
@@ -599,7 +656,7 @@ def run_task(
     files: dict[str, dict[str, bytes]],
     progress: Any = None,
 ) -> list[dict]:
-    """The body of one Ray task: the seeds of ``specs``, one after another.
+    """The body of one Ray task: the seeds of ``specs`` (:func:`train_group`).
 
     On a node that sees the driver's ``results/`` (the token file
     matches) it trains there directly. Otherwise it trains in a scratch
@@ -619,23 +676,21 @@ def run_task(
     else:
         key = hashlib.sha1(results.encode()).hexdigest()[:12]
         work = Path(tempfile.gettempdir()) / "rlteach-sweep" / key
-    out = []
-    # A batched multi-seed train(cfg, seeds=[...]) takes over here once
-    # the agents have one; until then the seeds run one after another.
     for spec in specs:
         folder = work / "results" / spec.name
         if not shared and not (folder / "checkpoints" / "last.pt").is_file():
             for rel, data in files.get(spec.name, {}).items():
                 write_atomic(folder / rel, data)
-        result = train_spec(spec, work, progress)
+    out = train_group(specs, work, progress)
+    for result in out:
         result["shared"] = shared
         if not shared:
+            folder = work / "results" / result["name"]
             result["files"] = {
                 rel: (folder / rel).read_bytes()
                 for rel in RESULT_FILES
                 if (folder / rel).is_file()
             }
-        out.append(result)
     return out
 
 
@@ -686,7 +741,14 @@ def connect(address: str | None, num_cpus: int | None = None) -> bool:
     if address:
         ray.init(address=address, **kwargs)
     else:
-        ray.init(num_cpus=num_cpus, include_dashboard=False, **kwargs)
+        # Ray runs workers at nice 15 by default; runs of this command are
+        # its main work, so they get the priority `rlteach train` would.
+        ray.init(
+            num_cpus=num_cpus,
+            include_dashboard=False,
+            _system_config={"worker_niceness": 0},
+            **kwargs,
+        )
     return True
 
 
@@ -749,7 +811,10 @@ def execute(
         while pending or running:
             while pending and len(running) < limit:
                 chunk = pending.pop(0)
-                mem = max(costs[s.name].memory_gb for s in chunk)
+                mems = [costs[s.name].memory_gb for s in chunk]
+                module = importlib.import_module(ALGO_MODULES[chunk[0].algo])
+                # K seeds batched hold K replays; one after another, one
+                mem = sum(mems) if batched(module) else max(mems)
                 files = {s.name: _seed_files(s, results) for s in chunk}
                 ref = task.options(
                     num_cpus=chunk[0].cpus,
@@ -774,7 +839,10 @@ def execute(
                         write_atomic(results / result["name"] / rel, data)
                     done.append(result["name"])
                 bar.update(len(chunk))
-            steps = ray.get(progress.snapshot.remote())
+            try:
+                steps = ray.get(progress.snapshot.remote(), timeout=30)
+            except ray.exceptions.GetTimeoutError:
+                steps = {}
             now = [
                 f"{s.name} {steps.get(s.name, 0):,}/{s.budget:,}"
                 for chunk in running.values()
@@ -784,6 +852,7 @@ def execute(
             bar.set_postfix_str("; ".join(now)[:200], refresh=True)
     finally:
         bar.close()
+        ray.kill(progress)
         (results / TOKEN_FILE).unlink(missing_ok=True)
     return {"done": done, "failed": failed}
 
@@ -865,7 +934,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _results_root(arg: str | None) -> Path:
     if arg:
-        return Path(arg).resolve()
+        path = Path(arg).resolve()
+        if path.name != "results":
+            raise RLTeachError(
+                f"--results {arg}: the folder must be named results (each "
+                "run's config says run_dir = results/<run>); try "
+                f"{Path(arg) / 'results'}"
+            )
+        return path
     from rlteach.book import repo_root
 
     return repo_root() / "results"

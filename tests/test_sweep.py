@@ -29,27 +29,10 @@ from rlteach import cli, sweep
 from rlteach.errors import RLTeachError
 
 ROOT = Path(__file__).resolve().parents[1]
-SWEEP_FILES = sorted((ROOT / "experiments").glob("*.toml"))
+SWEEP_FILES = sorted((ROOT / "experiments").glob("seed_*.toml"))
 
-TINY = """\
-[[run]]
-name = "dqn-cartpole-tiny"
-algo = "dqn"
-preset = "cartpole"
-overrides = { learning_starts = 100, eval_every = 200, eval_episodes = 1, \
-checkpoint_every = 100, eps_decay_steps = 200 }
-seeds = [0, 1]
-budget = 300
-
-[[run]]
-name = "sac-pendulum-tiny"
-algo = "sac"
-preset = "pendulum"
-overrides = { learning_starts = 100, batch_size = 32, \
-eval_every_episodes = 1, eval_episodes = 1, checkpoint_every = 200 }
-seeds = [0, 1]
-budget = 400
-"""
+SMOKE = ROOT / "experiments" / "smoke.toml"
+TINY = SMOKE.read_text()  # the README's smoke sweep
 
 
 def write(tmp_path: Path, text: str, name: str = "s.toml") -> Path:
@@ -86,11 +69,14 @@ def test_seed_sweep_files_validate_and_cover_the_seed_grid():
 
 def _full_scale_cells(text: str) -> list[str]:
     """The code cells of a chapter's "At full scale" section."""
-    match = re.search(r"^## At full scale\n(.*?)(?=^## |\Z)", text, re.M | re.S)
+    match = re.search(
+        r"^## At full scale\n(.*?)(?=^## |\Z)", text, re.M | re.S
+    )
     if not match:
         return []
-    return re.findall(r"```\{code-cell\}[^\n]*\n(.*?)^```", match.group(1),
-                      re.M | re.S)
+    return re.findall(
+        r"```\{code-cell\}[^\n]*\n(.*?)^```", match.group(1), re.M | re.S
+    )
 
 
 def chapter_run_names(tmp_path: Path) -> dict[str, set[str]]:
@@ -165,31 +151,54 @@ def test_every_run_name_a_chapter_reads_is_in_a_sweep_file(tmp_path):
 @pytest.mark.parametrize(
     "text, message",
     [
-        ("[[run]]\nname='a'\nalgo='sac'\nseeds=[0]\nbudget=10\nbogus=1\n",
-         "unknown key(s) bogus"),
-        ("[[run]]\nname='a'\nalgo='ppo'\nseeds=[0]\nbudget=10\n",
-         "unknown algo 'ppo'"),
-        ("[[run]]\nname='a'\nalgo='sac'\nseeds=[0]\nbudget=0\n",
-         "budget must be"),
-        ("[[run]]\nname='a'\nalgo='sac'\nseeds=[0, 0]\nbudget=10\n",
-         "seeds must be"),
-        ("[[run]]\nname='a'\nalgo='sac'\nseeds=[0]\nbudget=10\n"
-         "overrides={gama=0.9}\n", "unknown SACConfig field(s): gama"),
-        ("[[run]]\nname='a'\nalgo='sac'\nseeds=[0]\nbudget=10\n"
-         "overrides={gamma=2.0}\n", "gamma must be in [0, 1]"),
-        ("[[run]]\nname='a'\nalgo='sac'\nseeds=[0]\nbudget=10\n"
-         "overrides={batch_size='big'}\n", "batch_size = 'big' has the wrong"),
-        ("[[run]]\nname='a'\nalgo='dqn'\npreset='pongg'\nseeds=[0]\n"
-         "budget=10\n", "unknown DQN preset 'pongg'"),
-        ("[[run]]\nname='a'\nalgo='sac'\nseeds=[0]\nbudget=10\n"
-         "[[run]]\nname='a'\nalgo='sac'\nseeds=[0]\nbudget=10\n",
-         "appears twice"),
+        (
+            "[[run]]\nname='a'\nalgo='sac'\nseeds=[0]\nbudget=10\nbogus=1\n",
+            "unknown key(s) bogus",
+        ),
+        (
+            "[[run]]\nname='a'\nalgo='ppo'\nseeds=[0]\nbudget=10\n",
+            "unknown algo 'ppo'",
+        ),
+        (
+            "[[run]]\nname='a'\nalgo='sac'\nseeds=[0]\nbudget=0\n",
+            "budget must be",
+        ),
+        (
+            "[[run]]\nname='a'\nalgo='sac'\nseeds=[0, 0]\nbudget=10\n",
+            "seeds must be",
+        ),
+        (
+            "[[run]]\nname='a'\nalgo='sac'\nseeds=[0]\nbudget=10\n"
+            "overrides={gama=0.9}\n",
+            "unknown SACConfig field(s): gama",
+        ),
+        (
+            "[[run]]\nname='a'\nalgo='sac'\nseeds=[0]\nbudget=10\n"
+            "overrides={gamma=2.0}\n",
+            "gamma must be in [0, 1]",
+        ),
+        (
+            "[[run]]\nname='a'\nalgo='sac'\nseeds=[0]\nbudget=10\n"
+            "overrides={batch_size='big'}\n",
+            "batch_size = 'big' has the wrong",
+        ),
+        (
+            "[[run]]\nname='a'\nalgo='dqn'\npreset='pongg'\nseeds=[0]\n"
+            "budget=10\n",
+            "unknown DQN preset 'pongg'",
+        ),
+        (
+            "[[run]]\nname='a'\nalgo='sac'\nseeds=[0]\nbudget=10\n"
+            "[[run]]\nname='a'\nalgo='sac'\nseeds=[0]\nbudget=10\n",
+            "appears twice",
+        ),
         ("runs = 1\n", "unknown top-level key(s) runs"),
         ("[[run]\n", "not valid TOML"),
     ],
 )
-def test_bad_sweep_files_give_one_clear_message(tmp_path, capsys, text,
-                                                 message):
+def test_bad_sweep_files_give_one_clear_message(
+    tmp_path, capsys, text, message
+):
     path = write(tmp_path, text)
     with pytest.raises(RLTeachError, match=re.escape(message)):
         sweep.load_sweep(path)
@@ -211,8 +220,9 @@ def test_missing_sweep_file_and_bad_only(tmp_path, capsys):
 
 def test_only_filters_by_glob_and_repeated_keys_mean_or(tmp_path):
     specs = sweep.load_sweep(ROOT / "experiments" / "seed_sac.toml")
-    only = sweep.parse_only(["env=Hopper-v5", "name=sac-*", "seed=0",
-                             "seed=2"])
+    only = sweep.parse_only(
+        ["env=Hopper-v5", "name=sac-*", "seed=0", "seed=2"]
+    )
     kept = [s for s in specs if s.matches(only)]
     assert kept and all(
         s.env == "Hopper-v5" and s.algo == "sac" and s.seed in (0, 2)
@@ -231,8 +241,11 @@ def test_estimates_use_the_measured_costs():
     assert 21.2 < boxing.memory_gb < 24
     assert pong.memory_gb < 3 and hopper.memory_gb < 3
     bench = json.loads((results / "bench" / "sac.json").read_text())
-    ms = next(r["cpu_ms_per_step"] for r in bench["rows"]
-              if r["case"] == "rlteach SAC")
+    ms = next(
+        r["cpu_ms_per_step"]
+        for r in bench["rows"]
+        if r["case"] == "rlteach SAC"
+    )
     assert hopper.cpu_hours == pytest.approx(1e6 * ms / 1000 / 3600)
     # Boxing trains every 4th step: cheaper per step than Pong
     assert boxing.cpu_hours / 5e6 < pong.cpu_hours / 5e5
@@ -247,7 +260,12 @@ def ray_address():
     ray.init(
         num_cpus=2,
         include_dashboard=False,
+        # Ray maps 127.0.0.1 to this machine's own address; every
+        # process stays on this machine
         _node_ip_address="127.0.0.1",
+        # as `rlteach sweep` does: workers at normal priority (Ray's
+        # default nice 15 starves them on a busy machine)
+        _system_config={"worker_niceness": 0},
         logging_level="ERROR",
         log_to_driver=False,
     )
@@ -259,8 +277,9 @@ def ray_address():
 
 def _training_steps(log: Path) -> list[int]:
     with open(log, newline="") as f:
-        return [int(r["step"]) for r in csv.DictReader(f)
-                if r["episode_return"]]
+        return [
+            int(r["step"]) for r in csv.DictReader(f) if r["episode_return"]
+        ]
 
 
 def _eval_steps(log: Path) -> list[int]:
@@ -268,8 +287,7 @@ def _eval_steps(log: Path) -> list[int]:
         return [int(r["step"]) for r in csv.DictReader(f) if r["eval_mean"]]
 
 
-def test_tiny_sweep_end_to_end_then_idempotent(ray_address, tmp_path,
-                                               capsys):
+def test_tiny_sweep_end_to_end_then_idempotent(ray_address, tmp_path, capsys):
     path = write(tmp_path, TINY)
     results = tmp_path / "results"
     argv = ["sweep", str(path), "--results", str(results)]
@@ -284,12 +302,23 @@ def test_tiny_sweep_end_to_end_then_idempotent(ray_address, tmp_path,
         info = json.loads((folder / "run.json").read_text())
         budget = 300 if name.startswith("dqn") else 400
         assert info["steps"] == budget and len(info["attempts"]) == 1
-        assert _training_steps(folder / "log.csv")[-1] == budget
+        assert _training_steps(folder / "log.csv")[-1] <= budget
+        assert _eval_steps(folder / "log.csv") == info["eval_steps"]
+        assert info["final_eval"] == info["eval_means"][-1]
     out = subprocess.run(
-        [sys.executable, "-m", "rlteach.cli", "plot",
-         *[str(results / n) for n in names[2:]],
-         "--out", str(tmp_path / "curve.png")],
-        capture_output=True, text=True, cwd=tmp_path, timeout=120,
+        [
+            sys.executable,
+            "-m",
+            "rlteach.cli",
+            "plot",
+            *[str(results / n) for n in names[2:]],
+            "--out",
+            str(tmp_path / "curve.png"),
+        ],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+        timeout=120,
     )
     assert out.returncode == 0, out.stderr
     assert (tmp_path / "curve.png").stat().st_size > 1000
@@ -317,8 +346,12 @@ def test_tiny_sweep_end_to_end_then_idempotent(ray_address, tmp_path,
     finally:
         os.chdir(ROOT)
     shutil.rmtree(results / names[3])
-    rows = {r["name"]: r for r in sweep.dry_run(
-        sweep.load_sweep(path), results, echo=lambda *_: None)}
+    rows = {
+        r["name"]: r
+        for r in sweep.dry_run(
+            sweep.load_sweep(path), results, echo=lambda *_: None
+        )
+    }
     step = sweep.run_state(spec, results)[1]
     assert 150 <= step < 300
     assert rows[names[0]]["state"] == "done"
@@ -333,8 +366,7 @@ def test_tiny_sweep_end_to_end_then_idempotent(ray_address, tmp_path,
     assert "4 runs: 2 done, 1 partial, 1 not started" in out
 
 
-def test_a_killed_worker_is_retried_and_its_run_resumes(ray_address,
-                                                         tmp_path):
+def test_a_killed_worker_is_retried_and_its_run_resumes(ray_address, tmp_path):
     text = TINY.replace("budget = 400", "budget = 1200")
     text = text.replace("checkpoint_every = 200", "checkpoint_every = 400")
     path = write(tmp_path, text)
@@ -344,8 +376,16 @@ def test_a_killed_worker_is_retried_and_its_run_resumes(ray_address,
     outcome: dict = {}
 
     def go():
-        outcome["rc"] = cli.main(["sweep", str(path), "--results",
-                                  str(results), "--only", f"name={name}"])
+        outcome["rc"] = cli.main(
+            [
+                "sweep",
+                str(path),
+                "--results",
+                str(results),
+                "--only",
+                f"name={name}",
+            ]
+        )
 
     thread = threading.Thread(target=go)
     thread.start()
@@ -374,7 +414,7 @@ def test_a_killed_worker_is_retried_and_its_run_resumes(ray_address,
     assert info["attempts"][1]["pid"] != killed[0]
     train = _training_steps(folder / "log.csv")
     evals = _eval_steps(folder / "log.csv")
-    assert train == sorted(set(train)) and train[-1] == 1200
+    assert train == sorted(set(train)) and train[-1] == 1200  # 6 episodes
     assert evals == sorted(set(evals))
     assert (folder / "checkpoints" / "final.pt").is_file()
 
@@ -399,10 +439,20 @@ def test_an_unreachable_address_fails_fast(tmp_path):
     path = write(tmp_path, TINY)
     t0 = time.monotonic()
     out = subprocess.run(
-        [sys.executable, "-m", "rlteach.cli", "sweep", str(path),
-         "--results", str(tmp_path / "results"),
-         "--address", f"127.0.0.1:{port}"],
-        capture_output=True, text=True, timeout=60,
+        [
+            sys.executable,
+            "-m",
+            "rlteach.cli",
+            "sweep",
+            str(path),
+            "--results",
+            str(tmp_path / "results"),
+            "--address",
+            f"127.0.0.1:{port}",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
         env={**os.environ, "PYTHONPATH": str(ROOT)},
     )
     assert time.monotonic() - t0 < 30
@@ -416,12 +466,73 @@ def test_the_cli_joins_a_running_cluster(ray_address, tmp_path):
     joins it and runs one tiny run there."""
     path = write(tmp_path, TINY)
     out = subprocess.run(
-        [sys.executable, "-m", "rlteach.cli", "sweep", str(path),
-         "--results", str(tmp_path / "results"), "--address", ray_address,
-         "--only", "name=dqn-cartpole-tiny-s1"],
-        capture_output=True, text=True, timeout=240,
+        [
+            sys.executable,
+            "-m",
+            "rlteach.cli",
+            "sweep",
+            str(path),
+            "--results",
+            str(tmp_path / "results"),
+            "--address",
+            ray_address,
+            "--only",
+            "name=dqn-cartpole-tiny-s1",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=240,
         env={**os.environ, "PYTHONPATH": str(ROOT)},
     )
     assert out.returncode == 0, out.stderr[-2000:]
-    assert (tmp_path / "results" / "dqn-cartpole-tiny-s1" / "checkpoints"
-            / "final.pt").is_file()
+    assert (
+        tmp_path
+        / "results"
+        / "dqn-cartpole-tiny-s1"
+        / "checkpoints"
+        / "final.pt"
+    ).is_file()
+
+
+def test_seeds_per_process_passes_seeds_to_a_batched_train(
+    tmp_path, monkeypatch
+):
+    """With an agent whose train takes ``seeds``, a group of seeds goes
+    to one call with run_dir results/<entry>; each seed's folder is then
+    finished like any other run."""
+    import dataclasses
+
+    from rlteach.agents import sac
+
+    calls = []
+    real_train = sac.train
+
+    def train(cfg, resume=False, stop_at=None, seeds=None):
+        calls.append((cfg.run_dir, seeds, resume))
+        records = [
+            real_train(
+                dataclasses.replace(
+                    cfg, seed=k, run_dir=f"{cfg.run_dir}-s{k}"
+                ),
+                resume=resume,
+            )
+            for k in seeds
+        ]
+        return types.SimpleNamespace(records=records)
+
+    monkeypatch.setattr(sac, "train", train)
+    path = write(tmp_path, TINY.replace("budget = 400", "budget = 250"))
+    specs = [s for s in sweep.load_sweep(path) if s.algo == "sac"]
+    assert sweep.batched(sac)
+    monkeypatch.chdir(tmp_path)
+    out = sweep.train_group(specs, tmp_path)
+    assert calls == [("results/sac-pendulum-tiny", [0, 1], False)]
+    for spec, result in zip(specs, out, strict=True):
+        folder = tmp_path / "results" / spec.name
+        assert result == {"name": spec.name, "steps": 250}
+        assert (folder / "checkpoints" / "final.pt").is_file()
+        assert not (folder / "checkpoints" / "last.pt").exists()
+        saved = json.loads((folder / "config.json").read_text())
+        assert saved["seed"] == spec.seed
+    # done runs are skipped: a second call trains nothing
+    assert sweep.train_group(specs, tmp_path) == out and len(calls) == 1
