@@ -124,7 +124,7 @@ class RunSpec:
             "name": self.name,
             "entry": self.entry,
             "algo": self.algo,
-            "env": self.env or "",
+            "env": self.env or self.config().env_id,
             "preset": self.preset or "",
             "variant": self.variant or "",
             "seed": str(self.seed),
@@ -707,15 +707,9 @@ def _import_ray():
     return ray
 
 
-def connect(address: str | None, num_cpus: int | None = None) -> bool:
-    """Start Ray here, or join the cluster at ``address``.
-
-    Returns True when this call started Ray (the caller shuts it down).
-    An address that does not answer within 10 s raises RLTeachError.
-    """
-    ray = _import_ray()
-    if ray.is_initialized():
-        return False
+def check_address(address: str | None) -> str | None:
+    """``address`` (or ``RAY_ADDRESS``), refused with a clear message
+    when nothing answers there within 10 s."""
     address = address or os.environ.get("RAY_ADDRESS") or None
     if address and address not in ("auto", "local"):
         hostport = address.split("://", 1)[-1]
@@ -733,6 +727,19 @@ def connect(address: str | None, num_cpus: int | None = None) -> bool:
                 "one with `ray start --head` on the head machine, or leave "
                 "out --address (and RAY_ADDRESS) to run on this machine"
             ) from None
+    return address
+
+
+def connect(address: str | None, num_cpus: int | None = None) -> bool:
+    """Start Ray here, or join the cluster at ``address``.
+
+    Returns True when this call started Ray (the caller shuts it down).
+    An address that does not answer within 10 s raises RLTeachError.
+    """
+    ray = _import_ray()
+    if ray.is_initialized():
+        return False
+    address = check_address(address)
     kwargs: dict[str, Any] = dict(
         logging_level="ERROR",
         log_to_driver=False,
@@ -997,6 +1004,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.seeds_per_process < 1:
         raise RLTeachError("--seeds-per-process must be >= 1")
     only = parse_only(args.only)
+    if not args.dry_run:
+        check_address(args.address)  # fail fast, before building configs
     specs = [s for s in load_sweep(args.file) if s.matches(only)]
     if not specs:
         raise RLTeachError(
