@@ -921,9 +921,9 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         default=1,
         metavar="K",
-        help="give K seeds of one entry to one task. Today the task runs "
-        "them one after another (one memory reservation); a batched "
-        "multi-seed train() will take them together",
+        help="give K seeds of one entry to one task: one batched process "
+        "through train(cfg, seeds=[...]) where the agent has it (K memory "
+        "reservations), else one after another in that task (one)",
     )
     p.add_argument(
         "--results",
