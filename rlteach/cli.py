@@ -35,6 +35,7 @@ commands:
   assign         build or grade the classroom assignments
   bench          run the speed and memory benchmarks
   results        publish a finished run into results/, list results/
+  sweep FILE     run a sweep file's grid of runs on Ray (experiments/)
 
 examples:
   rlteach train dqn --preset cartpole
@@ -42,6 +43,7 @@ examples:
   rlteach train sac --env Hopper-v5 --preset seed --alpha auto
   rlteach eval runs/dqn-CartPole-v1-nature-s0 --episodes 10
   rlteach render runs/dqn-CartPole-v1-nature-s0 --out cartpole.mp4
+  rlteach sweep experiments/seed_sac.toml --only env=Hopper-v5 --dry-run
 """
 
 
@@ -213,6 +215,7 @@ COMMANDS = {
     "assign": lambda argv: _delegate("rlteach.assign", argv),
     "bench": lambda argv: _delegate("rlteach.bench", argv),
     "results": lambda argv: _delegate("rlteach.results", argv),
+    "sweep": lambda argv: _delegate("rlteach.sweep", argv),
 }
 
 

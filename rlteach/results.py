@@ -167,7 +167,7 @@ def summary(folder: Path) -> dict[str, Any]:
         "best_return": max(means) if means else None,
         "evaluations": len(means),
         "wall_seconds": info.get("wall_seconds"),
-        "steps_per_sec": info.get("steps_per_sec"),
+        "steps_per_second": info.get("steps_per_second"),
         "cpu": info.get("machine", {}).get("cpu", ""),
         "device": info.get("device", config.get("device", "")),
         "date": info.get("date", ""),
@@ -207,7 +207,7 @@ def markdown_table(rows: list[dict[str, Any]]) -> str:
             f"{r['budget']:,} | {r['state']} | {_fmt(r['final_return'], 1)}"
             f" | {_fmt(r['best_return'], 1)} | "
             f"{_fmt(wall / 3600, 2) + ' h' if wall else '-'} | "
-            f"{_fmt(r['steps_per_sec'], 0)} | {r['cpu'] or '-'} |"
+            f"{_fmt(r['steps_per_second'], 0)} | {r['cpu'] or '-'} |"
         )
     return "\n".join(lines)
 
@@ -390,7 +390,7 @@ def publish(
         "wall_time_note": "from config.json written at the start to "
         "final.pt written at the end",
         "steps": int(ckpt.get("step", config["total_steps"])),
-        "steps_per_sec": round(int(ckpt.get("step", 0)) / wall, 1),
+        "steps_per_second": round(int(ckpt.get("step", 0)) / wall, 1),
         "threads": config.get("threads"),
         "device": config.get("device", "cpu"),
         "machine": machine(),

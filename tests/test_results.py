@@ -45,7 +45,7 @@ def test_publish_writes_every_artifact(finished_run):
     assert info["commit"] == "abc123"
     assert info["steps"] == 400
     assert info["wall_seconds"] > 0
-    assert info["steps_per_sec"] == pytest.approx(
+    assert info["steps_per_second"] == pytest.approx(
         400 / info["wall_seconds"], rel=0.01
     )
     config = json.loads((dest / "config.json").read_text())
