@@ -309,6 +309,38 @@ def configuration_table(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def pending_table(root: Path | None = None) -> str:
+    """Markdown: the sweep entries (``experiments/*.toml``) with runs not
+    yet in ``results/``, with the command that makes them and their
+    estimated cost (``rlteach sweep --dry-run``'s estimate)."""
+    from rlteach import sweep
+
+    repo = _repo_root()
+    root = Path(root or results_root())
+    lines = [
+        "| sweep entry | budget | seeds to run | CPU-h per run | GB | "
+        "command |",
+        "| --- | ---: | --- | ---: | ---: | --- |",
+    ]
+    for path in sorted((repo / "experiments").glob("seed_*.toml")):
+        entries: dict[str, list] = {}
+        for spec in sweep.load_sweep(path):
+            if sweep.run_state(spec, root)[0] != "done":
+                entries.setdefault(spec.entry, []).append(spec)
+        for entry, specs in entries.items():
+            cost = sweep.estimate(specs[0], root)
+            seeds = ", ".join(str(s.seed) for s in specs)
+            lines.append(
+                f"| `{entry}` | {specs[0].budget:,} | {seeds} | "
+                f"{cost.cpu_hours:,.1f} | {cost.memory_gb:,.1f} | "
+                f"`rlteach sweep experiments/{path.name} --only "
+                f"entry={entry}` |"
+            )
+    if len(lines) == 2:
+        return "Every run of the sweep files is in `results/`."
+    return "\n".join(lines)
+
+
 def publish(
     run_dir: str | os.PathLike,
     name: str,
