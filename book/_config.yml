@@ -10,6 +10,7 @@ logo: ""
 only_build_toc_files: true
 exclude_patterns:
   - _build
+  - solutions   # instructors only: `rlteach book --solutions` reads them
   - Thumbs.db
   - .DS_Store
   - "**.ipynb_checkpoints"

@@ -20,6 +20,13 @@ chapter, stores the executed notebooks in Jupyter Book's execution cache,
 then builds the HTML book offline with Jupyter Book 1.x into
 ``book/_build/html`` (which then executes nothing: it takes the outputs
 from the cache).
+
+``rlteach book --solutions`` builds the instructors' book instead: the
+same chapters plus the exercises' solutions, ``book/solutions/NN_*.md``
+(executed like chapters), into ``book/_build/html-solutions``. The
+solution pages are listed only in the table of contents that
+:func:`solutions_toc` makes for that build, and the student build
+excludes the ``solutions/`` folder, so its HTML never holds them.
 """
 
 from __future__ import annotations
@@ -57,12 +64,18 @@ __all__ = [
     "repo_root",
     "results_path",
     "show",
+    "solution_entries",
+    "solutions_toc",
     "toc_entries",
     "video_file",
 ]
 
 #: Seconds one chapter may take to execute, all cells together.
 CHAPTER_TIMEOUT = 200.0
+
+#: The folder of ``book/`` with the exercises' solutions: read only by the
+#: instructors' build (``rlteach book --solutions``).
+SOLUTIONS = "solutions"
 
 _INSTALL_HINT = "pip install -e '.[book]'"
 _CHAPTER_RE = re.compile(r"^(0[1-9]|[1-9][0-9])_[a-z0-9_]+$")
@@ -337,6 +350,37 @@ def chapter_entries(book: str | os.PathLike | None = None) -> list[str]:
     """The numbered chapters of the toc (``NN_<topic>``, NN >= 01), in
     order."""
     return [e for e in toc_entries(book) if _CHAPTER_RE.match(Path(e).name)]
+
+
+def solution_entries(book: str | os.PathLike | None = None) -> list[str]:
+    """The instructors' solution pages, ``solutions/NN_<topic>``, one per
+    chapter of the toc that has one, in the chapters' order."""
+    book = Path(book) if book is not None else book_dir()
+    return [
+        f"{SOLUTIONS}/{e}"
+        for e in chapter_entries(book)
+        if (book / SOLUTIONS / f"{e}.md").is_file()
+    ]
+
+
+def solutions_toc(book: str | os.PathLike | None = None) -> dict[str, Any]:
+    """The instructors' table of contents: ``_toc.yml`` with one more
+    part, the solution pages. Made at build time, so that the two books
+    cannot list different chapters."""
+    book = Path(book) if book is not None else book_dir()
+    toc = _load_yaml(book / "_toc.yml")
+    entries = [{"file": e} for e in solution_entries(book)]
+    require(
+        bool(entries),
+        f"{book / SOLUTIONS} has no solution pages (NN_<topic>.md named "
+        "after the chapters)",
+    )
+    part = {"caption": "Solutions (instructors only)", "chapters": entries}
+    if "parts" in toc:
+        toc["parts"] = [*toc["parts"], part]
+    else:
+        toc["chapters"] = [*(toc.get("chapters") or []), *entries]
+    return toc
 
 
 def is_notebook(path: str | os.PathLike) -> bool:
@@ -639,6 +683,7 @@ def build_html(
     execute_notebooks: str | None = None,
     no_execute: Sequence[str] = (),
     quiet: bool = True,
+    solutions: bool = False,
 ) -> BuildResult:
     """Build the HTML book offline with Jupyter Book 1.x.
 
@@ -658,6 +703,11 @@ def build_html(
         outputs.
     quiet : bool
         Keep Sphinx's log in ``<out>/build.log`` instead of the terminal.
+    solutions : bool
+        Build the instructors' book: the table of contents of
+        :func:`solutions_toc` (the book plus ``solutions/``), into
+        ``<out>/html-solutions`` (log ``<out>/build-solutions.log``).
+        Without it, ``solutions/`` is excluded from the build.
 
     Returns
     -------
@@ -675,6 +725,12 @@ def build_html(
     excluded = list(execute_cfg.get("exclude_patterns") or [])
     execute_cfg["exclude_patterns"] = excluded + list(no_execute)
     config["execute"] = execute_cfg
+    # The student book never reads solutions/; the instructors' one does.
+    patterns = [
+        p for p in config.get("exclude_patterns") or [] if p != SOLUTIONS
+    ]
+    config["exclude_patterns"] = patterns + ([] if solutions else [SOLUTIONS])
+    html_name = "html-solutions" if solutions else "html"
     # Equations render offline when a local MathJax is installed (the
     # `book` extra has one); otherwise pages load MathJax from its CDN.
     mathjax = _local_mathjax()
@@ -689,8 +745,17 @@ def build_html(
     with tempfile.TemporaryDirectory(prefix="rlteach-book-") as tmp:
         cfg_path = Path(tmp) / "_config.yml"
         cfg_path.write_text(yaml.safe_dump(config, sort_keys=False))
+        toc_args: list[str] = []
+        if solutions:
+            toc_path = Path(tmp) / "_toc.yml"
+            toc_path.write_text(yaml.safe_dump(solutions_toc(book)))
+            toc_args = ["--toc", str(toc_path)]
         # jupyter-book writes to <path-output>/_build/html
-        staging = out.parent if out.name == "_build" else Path(tmp) / "o"
+        staging = (
+            out.parent
+            if out.name == "_build" and not solutions
+            else Path(tmp) / "o"
+        )
         cmd = [
             sys.executable,
             "-c",
@@ -702,9 +767,10 @@ def build_html(
             str(staging),
             "--config",
             str(cfg_path),
+            *toc_args,
             "--all",
         ]
-        log_path = out / "build.log"
+        log_path = out / ("build-solutions.log" if solutions else "build.log")
         with open(log_path, "w") as log:
             proc = subprocess.run(
                 cmd,
@@ -714,13 +780,13 @@ def build_html(
                 cwd=book,
                 check=False,
             )
-        if staging != out.parent:
-            html = out / "html"
+        if staging != out.parent and proc.returncode == 0:
+            html = out / html_name
             if html.exists():
                 shutil.rmtree(html)
             shutil.move(str(staging / "_build" / "html"), html)
     if mathjax is not None and proc.returncode == 0:
-        _copy_mathjax(mathjax, out / "html")
+        _copy_mathjax(mathjax, out / html_name)
     text = _ANSI_RE.sub("", log_path.read_text(errors="replace"))
     warnings = [
         line.strip()
@@ -730,7 +796,7 @@ def build_html(
     if proc.returncode != 0:
         tail = "\n".join(text.strip().splitlines()[-25:])
         raise RLTeachError(f"the HTML build failed (log: {log_path}):\n{tail}")
-    return BuildResult(out / "html", warnings, log_path)
+    return BuildResult(out / html_name, warnings, log_path)
 
 
 # --------------------------------------------------------------------------
@@ -781,6 +847,12 @@ def _parser() -> argparse.ArgumentParser:
         "--book",
         default=None,
         help="the book's folder (default: the repository's book/)",
+    )
+    p.add_argument(
+        "--solutions",
+        action="store_true",
+        help="the instructors' book: the chapters plus the exercises' "
+        "solutions (book/solutions/), into book/_build/html-solutions",
     )
     return p
 
@@ -866,6 +938,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     book = Path(args.book).resolve() if args.book else book_dir()
     require((book / "_toc.yml").is_file(), f"{book} has no _toc.yml")
     entries = toc_entries(book)
+    if args.solutions:
+        entries += solution_entries(book)
     missing = [e for e in entries if not _source(book, e).is_file()]
     notebooks = [e for e in entries if is_notebook(_source(book, e))]
     chosen = [] if args.no_execute else _select(entries, args.chapters)
@@ -919,9 +993,12 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     # scan again: a chapter written meanwhile must not be executed by the
     # build either
+    listed = toc_entries(book)
+    if args.solutions:
+        listed += solution_entries(book)
     uncached = [
         f"{e}.md"
-        for e in toc_entries(book)
+        for e in listed
         if is_notebook(_source(book, e))
         and not _is_cached(book, _source(book, e))
     ]
@@ -931,7 +1008,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             + ", ".join(u[:-3] for u in uncached)
         )
     print("building HTML ...", flush=True)
-    result = build_html(book, no_execute=uncached)
+    result = build_html(book, no_execute=uncached, solutions=args.solutions)
     for w in result.warnings:
         print(w)
     print(
