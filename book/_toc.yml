@@ -32,5 +32,6 @@ parts:
       - file: 14_open_questions
   - caption: Appendix
     chapters:
+      - file: course
       - file: performance
       - file: references
