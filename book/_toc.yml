@@ -33,5 +33,6 @@ parts:
   - caption: Appendix
     chapters:
       - file: results
+      - file: course
       - file: performance
       - file: references
