@@ -558,6 +558,9 @@ def _bar(player: _Player, episodes: int, max_steps, progress: bool):
     limit = max_steps
     if limit is None and player.env.spec is not None:
         limit = player.env.spec.max_episode_steps
+    if limit is None and player.env.has_wrapper_attr("_max_episode_steps"):
+        # Atari's limit is a wrapper above the frame skip, not in the spec
+        limit = player.env.get_wrapper_attr("_max_episode_steps")
     total = episodes * limit if limit else None
     return progress_bar(
         total=total, desc=f"render {player.env_id}", disable=not progress
