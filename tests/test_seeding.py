@@ -132,10 +132,16 @@ def test_cut_episodes_are_counted():
     assert done.n_cut == 0 and max(done.lengths) < 20
     capped = evaluate_episodes(env, lambda o: 0, 2, seed=0, max_steps=4)
     assert capped.cut == [True, True] and capped.lengths == [4, 4]
+    # the env's own time limit ends an episode; it is not a cut
     limited = make_env("CartPole-v1", for_eval=True, max_episode_steps=3)
     timed = evaluate_episodes(limited, lambda o: 0, 2, seed=0)
-    assert timed.n_cut == 2 and timed.lengths == [3, 3]
+    assert timed.n_cut == 0 and timed.lengths == [3, 3]
     assert (timed.mean, timed.std) == (3.0, 0.0)
+    both = evaluate_episodes(limited, lambda o: 0, 2, seed=0, max_steps=3)
+    assert both.n_cut == 0
+    assert evaluate_episodes(limited, lambda o: 0, 1, 0, max_steps=2).cut == [
+        True
+    ]
 
 
 def test_dqn_log_says_when_evaluation_episodes_were_cut(tmp_path):

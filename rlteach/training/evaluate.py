@@ -1,10 +1,12 @@
 """Evaluation: full episodes with the agent's greedy (or mean) action.
 
-An evaluation episode ends when the game does, or is *cut*: by the env's
-time limit (``truncated``) or by ``max_steps``. A policy that stalls (a
-greedy Breakout agent that never presses FIRE after a lost life) would
-otherwise play for the whole time limit; :class:`Evaluation` counts the
-cut episodes so that the training log can say so.
+An evaluation episode ends when the env ends it (the game is over, or the
+env's own time limit truncates it, which is how every Pendulum or MuJoCo
+episode ends), or it is *cut* by the evaluation's own cap ``max_steps``.
+A policy that stalls (a greedy Breakout agent that never presses FIRE
+after a lost life) would otherwise play until Atari's 27,000-step time
+limit; :class:`Evaluation` counts the cut episodes so that the training
+log can say so.
 """
 
 from __future__ import annotations
@@ -26,8 +28,8 @@ class Evaluation:
     returns: list[float]
     lengths: list[int]
     cut: list[bool]
-    """True where the episode was cut (time limit or ``max_steps``)
-    rather than ended by the game."""
+    """True where ``max_steps`` stopped the episode before the env ended
+    it."""
 
     @property
     def mean(self) -> float:
@@ -84,8 +86,8 @@ def evaluate_episodes(
     for i in range(episodes):
         obs, _ = env.reset(seed=seed + i)
         total, steps = 0.0, 0
-        terminated = truncated = False
-        while not (terminated or truncated):
+        terminated = truncated = cut = False
+        while not (terminated or truncated or cut):
             if n_actions and rng.random() < epsilon:
                 action = int(rng.integers(n_actions))
             else:
@@ -93,11 +95,10 @@ def evaluate_episodes(
             obs, reward, terminated, truncated, _ = env.step(action)
             total += float(reward)
             steps += 1
-            if max_steps is not None and steps >= max_steps:
-                truncated = True
+            cut = max_steps is not None and steps >= max_steps
         result.returns.append(total)
         result.lengths.append(steps)
-        result.cut.append(bool(truncated and not terminated))
+        result.cut.append(bool(cut and not (terminated or truncated)))
     return result
 
 
