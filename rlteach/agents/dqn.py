@@ -29,7 +29,7 @@ from rlteach import distributional, losses, targets
 from rlteach.envs.make import check_discrete, is_atari, make_env
 from rlteach.errors import RLTeachError, require
 from rlteach.nets.modes import training_mode
-from rlteach.nets.qnet import QNetwork, amx_available
+from rlteach.nets.qnet import QNetwork
 from rlteach.nets.torsos import MLPTorso, NatureCNN
 from rlteach.replay.frames import FrameReplay
 from rlteach.replay.prioritized import PrioritizedReplay
@@ -42,6 +42,12 @@ from rlteach.training.checkpoint import (
     save_checkpoint,
     set_generator_state,
     set_rng_state,
+)
+from rlteach.training.device import (
+    batch_to_device,
+    bf16_supported,
+    check_device_name,
+    resolve_device,
 )
 from rlteach.training.evaluate import evaluate
 from rlteach.training.progress import postfix, progress_bar
@@ -172,6 +178,10 @@ class DQNConfig:
     """End the run (as finished) at the first evaluation whose mean return
     reaches this (None: always run ``total_steps``)."""
 
+    device: str = "cpu"
+    """Torch device of the networks: "cpu", "cuda" or "auto" (cuda when
+    present). The replay stays in host memory; batches are sent with
+    pinned, non-blocking copies."""
     run_dir: str | None = None
     """Where the run folder goes (default: runs/dqn-<env>-s<seed>)."""
     checkpoint_every: int = 50_000
@@ -188,7 +198,8 @@ class DQNConfig:
     cnn_bf16: bool | None = None
     """Run the Atari CNN under bfloat16 autocast; parameters, gradients
     and Adam stay float32. None: on when the CPU has AMX tiles, where it
-    makes a Pong update about 1.5x faster (benchmarks/bench_floor.py)."""
+    makes a Pong update about 1.5x faster (benchmarks/bench_floor.py),
+    or when the CUDA card supports bfloat16."""
 
     def validate(self) -> DQNConfig:
         """Refuse bad values with a message naming the field."""
@@ -222,6 +233,7 @@ class DQNConfig:
             f"conv_init must be 'uniform' or 'normal', got {self.conv_init!r}",
         )
         require(self.eval_every >= 1, "eval_every must be >= 1")
+        check_device_name(self.device)
         return self
 
     def variant_tag(self) -> str:
@@ -360,8 +372,9 @@ class DQNAgent:
         self.cfg = cfg
         self.n_actions = n_actions
         self.atari = len(obs_shape) == 3
-        self.q_net = self._build(obs_shape)
-        self.target_net = self._build(obs_shape)
+        self.device = resolve_device(cfg.device)
+        self.q_net = self._build(obs_shape).to(self.device)
+        self.target_net = self._build(obs_shape).to(self.device)
         self.target_pair = targets.TargetPair(self.target_net, self.q_net)
         self.target_pair.hard_update()
         self.target_net.requires_grad_(False)
@@ -371,7 +384,9 @@ class DQNAgent:
             self.q_net.parameters(), lr=cfg.lr, eps=cfg.adam_eps, fused=True
         )
         self.z = (
-            distributional.support(cfg.v_min, cfg.v_max, cfg.n_atoms)
+            distributional.support(cfg.v_min, cfg.v_max, cfg.n_atoms).to(
+                self.device
+            )
             if cfg.distributional
             else None
         )
@@ -383,7 +398,11 @@ class DQNAgent:
         bf16 = False
         if self.atari:
             torso = NatureCNN(in_channels=obs_shape[0], init=cfg.conv_init)
-            bf16 = amx_available() if cfg.cnn_bf16 is None else cfg.cnn_bf16
+            bf16 = (
+                bf16_supported(self.device)
+                if cfg.cnn_bf16 is None
+                else cfg.cnn_bf16
+            )
         else:
             torso = MLPTorso(int(np.prod(obs_shape)), hidden=cfg.mlp_torso)
         return QNetwork(
@@ -399,6 +418,7 @@ class DQNAgent:
 
     def _obs_tensor(self, obs: np.ndarray) -> torch.Tensor:
         t = torch.as_tensor(np.asarray(obs)).unsqueeze(0)
+        t = t.to(self.device, non_blocking=True)
         return t if self.atari else t.float()
 
     def expected_q(self, net: QNetwork, obs: torch.Tensor) -> torch.Tensor:
@@ -412,7 +432,7 @@ class DQNAgent:
         """Greedy-mode Q values [A] for one observation (for rendering)."""
         with training_mode(self.q_net, False), torch.inference_mode():
             q = self.expected_q(self.q_net, self._obs_tensor(obs))[0]
-        return q.numpy()
+        return q.cpu().numpy()
 
     def epsilon(self, step: int) -> float:
         """Exploration epsilon at ``step`` (0 with noisy nets)."""
@@ -441,10 +461,11 @@ class DQNAgent:
         if cfg.noisy:
             self.q_net.reset_noise()
             self.target_net.reset_noise()
+        batch = batch_to_device(batch, self.device)
         obs = batch.obs if self.atari else batch.obs.float()
         next_obs = batch.next_obs if self.atari else batch.next_obs.float()
         action = batch.action.long().reshape(-1)
-        rows = torch.arange(action.shape[0])
+        rows = torch.arange(action.shape[0], device=self.device)
         weights = batch.weights if cfg.prioritized else None
         if cfg.distributional:
             logits = self.q_net(obs)[rows, action]  # [B, N]
@@ -515,8 +536,11 @@ class UpdateMetrics:
     """Mean loss and Q since the last log row, summed as tensors so the
     training loop never waits on ``.item()``; read once per row."""
 
-    def __init__(self) -> None:
-        self.loss, self.q, self.n = torch.zeros(()), torch.zeros(()), 0
+    def __init__(self, device: torch.device | str = "cpu") -> None:
+        self.device = device
+        self.loss = torch.zeros((), device=device)
+        self.q = torch.zeros((), device=device)
+        self.n = 0
 
     def add(self, loss: torch.Tensor, q_mean: torch.Tensor) -> None:
         self.loss += loss
@@ -531,7 +555,7 @@ class UpdateMetrics:
                 "loss": float(self.loss) / self.n,
                 "q_mean": float(self.q) / self.n,
             }
-        self.__init__()
+        self.__init__(self.device)
         return out
 
 
@@ -652,7 +676,7 @@ def train(
 
     obs, _ = env.reset(seed=episode_seed(cfg.seed, episode))
     ep_return, recent = 0.0, deque(maxlen=20)
-    metrics = UpdateMetrics()
+    metrics = UpdateMetrics(agent.device)
     next_ckpt = (step // cfg.checkpoint_every + 1) * cfg.checkpoint_every
     bar = progress_bar(
         cfg.total_steps, step, f"dqn {cfg.env_id}", disable=not cfg.progress
@@ -678,7 +702,7 @@ def train(
                 batch = replay.sample(cfg.batch_size)
             loss, priority, q_mean = agent.update(batch)
             if cfg.prioritized:
-                replay.update_priorities(batch.indices, priority.numpy())
+                replay.update_priorities(batch.indices, priority.cpu().numpy())
             metrics.add(loss, q_mean)
         if cfg.target_update == "hard" and step % cfg.target_update_every == 0:
             agent.target_pair.hard_update()
@@ -771,8 +795,9 @@ def train(
     )
 
 
-def load(path: str | Path) -> DQNAgent:
-    """A trained agent from a run folder or a checkpoint file."""
+def load(path: str | Path, device: str = "cpu") -> DQNAgent:
+    """A trained agent from a run folder or a checkpoint file, its
+    networks on ``device``."""
     from rlteach.agents import checkpoint_path
 
     path = checkpoint_path(path)
@@ -780,6 +805,7 @@ def load(path: str | Path) -> DQNAgent:
     fields = {f.name for f in dataclasses.fields(DQNConfig)}
     saved = {k: v for k, v in ckpt["config"].items() if k in fields}
     saved["mlp_torso"] = tuple(saved.get("mlp_torso", ()))
+    saved["device"] = device
     cfg = DQNConfig(**saved)
     agent = DQNAgent(cfg, tuple(ckpt["obs_shape"]), int(ckpt["n_actions"]))
     agent.load_state_dict(ckpt["agent"], path)

@@ -60,6 +60,7 @@ from rlteach.training.checkpoint import (
     set_generator_state,
     set_rng_state,
 )
+from rlteach.training.device import resolve_device
 from rlteach.training.evaluate import evaluate
 from rlteach.training.progress import postfix, progress_bar
 from rlteach.training.run import (
@@ -252,19 +253,6 @@ class SACConfig(OffPolicyConfig):
 def default_run_dir(algo: str, cfg: Any) -> Path:
     env = cfg.env_id.replace("/", "-")
     return Path(cfg.run_dir or f"runs/{algo}-{env}-s{cfg.seed}")
-
-
-def resolve_device(name: str) -> torch.device:
-    """ "auto" -> cuda when available, else cpu; RLTeachError if missing."""
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name.startswith("cuda"):
-        require(
-            torch.cuda.is_available(),
-            f"device={name!r} but this torch has no CUDA device; use "
-            "device='cpu' (or 'auto')",
-        )
-    return torch.device(name)
 
 
 # The seed's hyperparameters (4.2.1), the batch size most published results
