@@ -321,12 +321,20 @@ class DDPGAgent:
 
 
 def train(
-    cfg: DDPGConfig, resume: bool = False, stop_at: int | None = None
+    cfg: DDPGConfig,
+    resume: bool = False,
+    stop_at: int | None = None,
+    seeds: list[int] | None = None,
 ) -> RunRecord:
     """Train DDPG or TD3 (``cfg.algo``) and write its run folder.
 
-    ``resume`` and ``stop_at`` work as in :func:`rlteach.agents.sac.train`.
+    ``resume``, ``stop_at`` and ``seeds`` work as in
+    :func:`rlteach.agents.sac.train`.
     """
+    if seeds is not None:
+        from rlteach.agents.batched_offpolicy import train_ddpg_seeds
+
+        return train_ddpg_seeds(cfg, seeds, resume, stop_at)
     cfg.validate()
     if cfg.threads:
         torch.set_num_threads(cfg.threads)

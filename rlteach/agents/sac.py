@@ -598,7 +598,10 @@ def make_replay(cfg: Any, obs_dim: int, act_dim: int) -> UniformReplay:
 
 
 def train(
-    cfg: SACConfig, resume: bool = False, stop_at: int | None = None
+    cfg: SACConfig,
+    resume: bool = False,
+    stop_at: int | None = None,
+    seeds: list[int] | None = None,
 ) -> RunRecord:
     """Train SAC and write its run folder.
 
@@ -607,7 +610,16 @@ def train(
     uninterrupted run would (when ``save_replay`` is on). ``stop_at`` ends
     this call at the first episode end at or after that step, with a
     checkpoint, as if the run had been interrupted there.
+
+    With ``seeds`` (a list of seeds), K learners train in this process
+    as one batched computation and write one run folder each
+    (:func:`rlteach.agents.batched_offpolicy.train_seeds`); the result
+    is then a :class:`~rlteach.agents.batched_offpolicy.SeedRuns`.
     """
+    if seeds is not None:
+        from rlteach.agents.batched_offpolicy import train_sac_seeds
+
+        return train_sac_seeds(cfg, seeds, resume, stop_at)
     cfg.validate()
     if cfg.threads:
         torch.set_num_threads(cfg.threads)

@@ -234,7 +234,10 @@ class SquashedGaussianPolicy(nn.Module):
         return mu, log_std
 
     def forward(
-        self, obs: Tensor, deterministic: bool = False
+        self,
+        obs: Tensor,
+        deterministic: bool = False,
+        noise: Tensor | None = None,
     ) -> tuple[Tensor, Tensor]:
         r"""Sample an action and its log-probability.
 
@@ -244,6 +247,10 @@ class SquashedGaussianPolicy(nn.Module):
         deterministic : bool
             Act :math:`\tanh(\mu)` (evaluation); ``log_pi`` is then the
             density at :math:`u = \mu`.
+        noise : Tensor[B, D], optional
+            :math:`\epsilon`, drawn by the caller (the batched many-seed
+            learners draw each seed's from its own stream); by default
+            drawn here from the global generator.
 
         Returns
         -------
@@ -256,7 +263,8 @@ class SquashedGaussianPolicy(nn.Module):
         if deterministic:
             u = mu
         else:
-            u = mu + log_std.exp() * torch.randn_like(mu)
+            eps = torch.randn_like(mu) if noise is None else noise
+            u = mu + log_std.exp() * eps
         return torch.tanh(u), squashed_gaussian_log_prob(u, mu, log_std)
 
     def sample_action(

@@ -1,0 +1,270 @@
+r"""Many seeds, one process: the machinery the batched learners share.
+
+K learners of one configuration, differing only in their seed, train as
+one computation. Each seed's agent is built by its own constructor, under
+its own seed, exactly as a single-seed run builds it; then
+
+- :class:`Stacked` stacks the K copies of a network's parameters and
+  buffers on a new leading dimension and makes each agent's own tensors
+  *views* of its slice. The batched update runs on the stacked tensors
+  (``torch.func.functional_call`` under ``torch.vmap``, the same pure
+  loss and target functions the single-seed update calls); each agent's
+  module always holds its seed's current values, so acting, evaluation
+  and checkpoints use the ordinary single-seed code.
+- Adam is elementwise, so one (fused) Adam over the stacked tensors is K
+  independent Adams; :func:`optimizer_slice` and
+  :func:`load_optimizer_slices` convert its state to and from each
+  agent's own optimizer (the format of a single-seed checkpoint).
+- :class:`Streams` gives each seed its own torch random stream: the state
+  the global generator would have in that seed's own run, swapped in
+  around every draw of that seed.
+- :func:`finite_rows` is the per-seed check that stops a diverged seed.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import fields
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from rlteach.errors import RLTeachError, require
+
+
+class Stacked:
+    """K copies of one architecture, stacked: ``params[name]`` is
+    ``[K, *shape]``; each module's own tensors become views of slice k.
+
+    Parameters
+    ----------
+    modules : sequence of nn.Module
+        The K modules, all of one architecture.
+    trainable : bool
+        Whether the stacked parameters are leaves that collect gradients.
+    """
+
+    def __init__(self, modules: Sequence[nn.Module], trainable: bool):
+        first = modules[0]
+        self.base = first
+        p_names = [n for n, _ in first.named_parameters()]
+        b_names = [n for n, _ in first.named_buffers()]
+        with torch.no_grad():
+            self.params = {
+                n: torch.stack([m.get_parameter(n).detach() for m in modules])
+                for n in p_names
+            }
+            self.buffers = {
+                n: torch.stack([m.get_buffer(n).detach() for m in modules])
+                for n in b_names
+            }
+        for tensor in self.params.values():
+            tensor.requires_grad_(trainable)
+        for k, module in enumerate(modules):
+            for n, stacked in self.params.items():
+                module.get_parameter(n).data = stacked.detach()[k]
+            for n, stacked in self.buffers.items():
+                module.get_buffer(n).data = stacked[k]
+
+    def state(self) -> dict[str, Tensor]:
+        """Parameters and buffers, for ``functional_call`` under vmap."""
+        return {**self.params, **self.buffers}
+
+    def detached(self) -> dict[str, Tensor]:
+        """:meth:`state` without gradient (frozen networks, targets)."""
+        return {n: t.detach() for n, t in self.state().items()}
+
+    def tensors(self) -> list[Tensor]:
+        """Parameters then buffers, in the modules' own order."""
+        return list(self.params.values()) + list(self.buffers.values())
+
+
+def call(module: nn.Module, state: dict, *args: Any, **kwargs: Any) -> Any:
+    """``module(*args, **kwargs)`` with ``state`` as its tensors."""
+    return torch.func.functional_call(module, state, args, kwargs)
+
+
+class StackedTargets:
+    r"""A stacked target network and its stacked online network: the
+    updates of :class:`rlteach.targets.TargetPair` on all K seeds at once
+    (elementwise, so each seed's slice gets its own update)."""
+
+    def __init__(self, target: Stacked, online: Stacked) -> None:
+        pairs = list(zip(target.tensors(), online.tensors(), strict=True))
+        floats = [(t, o) for t, o in pairs if t.is_floating_point()]
+        self._t = [t for t, _ in floats]
+        self._o = [o.detach() for _, o in floats]
+        self._pairs = [(t, o.detach()) for t, o in pairs]
+        self._others = [
+            (t, o) for t, o in self._pairs if not t.is_floating_point()
+        ]
+
+    def soft_update(self, tau: float) -> None:
+        r""":math:`\bar\theta \leftarrow \tau \theta + (1 - \tau)
+        \bar\theta` (as ``TargetPair.soft_update``)."""
+        if tau == 1.0:
+            self.hard_update()
+            return
+        with torch.no_grad():
+            if self._t:
+                torch._foreach_lerp_(self._t, self._o, tau)
+            for t, o in self._others:
+                t.copy_(o)
+
+    def hard_update(self) -> None:
+        r""":math:`\bar\theta \leftarrow \theta`."""
+        with torch.no_grad():
+            for t, o in self._pairs:
+                t.copy_(o)
+
+
+def optimizer_slice(
+    stacked: torch.optim.Optimizer, k: int, own: torch.optim.Optimizer
+) -> dict:
+    """Seed k's state of a stacked optimizer, as ``own.state_dict()``
+    (``own``: that seed's single-seed optimizer, same parameter order)."""
+    template = own.state_dict()
+    state = {}
+    for i, p in enumerate(stacked.param_groups[0]["params"]):
+        entry = stacked.state.get(p)
+        if not entry:
+            continue
+        state[i] = {
+            name: value.clone() if name == "step" else value[k].clone()
+            for name, value in entry.items()
+        }
+    return {"state": state, "param_groups": template["param_groups"]}
+
+
+def load_optimizer_slices(
+    stacked: torch.optim.Optimizer, states: Sequence[dict]
+) -> None:
+    """Set a stacked optimizer from K single-seed optimizer states."""
+    params = stacked.param_groups[0]["params"]
+    counts = {len(s["state"]) for s in states}
+    require(
+        len(counts) == 1,
+        "the seeds' checkpoints disagree on their optimizer state; they "
+        "were not written by one batched run",
+    )
+    for i, p in enumerate(params):
+        if i not in states[0]["state"]:
+            continue
+        entries = [s["state"][i] for s in states]
+        merged = {}
+        for name in entries[0]:
+            values = [e[name] for e in entries]
+            if name == "step":
+                merged[name] = values[0].clone().to(p.device)
+            else:
+                merged[name] = torch.stack(values).to(p.device, p.dtype)
+        stacked.state[p] = merged
+
+
+class Streams:
+    """One torch random stream per seed, carried as generator states.
+
+    ``Streams.capture()`` after building seed k's agent under
+    ``torch.manual_seed(seed_k)`` records the state that seed's own run
+    would continue from; :meth:`use` swaps it into the global generator
+    for the draws of that seed and saves it back.
+    """
+
+    def __init__(self) -> None:
+        self.states: list[Tensor] = []
+
+    def capture(self) -> None:
+        self.states.append(torch.get_rng_state())
+
+    @contextmanager
+    def use(self, k: int) -> Iterator[None]:
+        outer = torch.get_rng_state()
+        torch.set_rng_state(self.states[k])
+        try:
+            yield
+        finally:
+            self.states[k] = torch.get_rng_state()
+            torch.set_rng_state(outer)
+
+
+def stack_batches(batches: Sequence[Any], device: torch.device) -> Any:
+    """K replay batches as one with ``[K, B, ...]`` tensors on
+    ``device`` (the ``indices`` of each seed kept as a list)."""
+    first = batches[0]
+    stacked = {
+        f.name: torch.stack([getattr(b, f.name) for b in batches])
+        for f in fields(first)
+        if f.name != "indices"
+    }
+    out = type(first)(**stacked, indices=[b.indices for b in batches])
+    if device.type == "cpu":
+        return out
+    pinned = {k: v.pin_memory() for k, v in stacked.items()}
+    for key, value in pinned.items():
+        setattr(out, key, value.to(device, non_blocking=True))
+    return out
+
+
+def finite_rows(metrics: Tensor) -> list[bool]:
+    """Per seed, whether every logged quantity of its update is finite.
+
+    ``metrics`` is ``[K, M]``. The one check that stops a diverged seed in
+    a batched run (a single place, to share with a run-wide guard).
+    """
+    return torch.isfinite(metrics).all(dim=1).tolist()
+
+
+_RANGE = re.compile(r"^(\d+)-(\d+)$")
+
+
+def parse_seeds(text: str) -> list[int]:
+    """``"0,1,2"`` or ``"0-7"`` (or a mix, ``"0-3,8"``) -> seeds.
+
+    Raises RLTeachError for an empty list, a malformed item, a negative
+    seed, a reversed range or a repeated seed.
+    """
+    hint = "use a list such as 0,1,2,3 or a range such as 0-7"
+    text = str(text).strip()
+    if not text:
+        raise RLTeachError(f"--seeds is empty; {hint}")
+    seeds: list[int] = []
+    for item in text.split(","):
+        item = item.strip()
+        match = _RANGE.match(item)
+        if match:
+            lo, hi = int(match[1]), int(match[2])
+            if lo > hi:
+                raise RLTeachError(
+                    f"--seeds range {item!r} runs backwards; {hint}"
+                )
+            seeds.extend(range(lo, hi + 1))
+        elif item.isdigit():
+            seeds.append(int(item))
+        elif re.fullmatch(r"-\d+", item):
+            raise RLTeachError(
+                f"--seeds has a negative seed {item}; seeds are >= 0"
+            )
+        else:
+            raise RLTeachError(f"--seeds item {item!r} is malformed; {hint}")
+    check_seeds(seeds)
+    return seeds
+
+
+def check_seeds(seeds: Sequence[int]) -> list[int]:
+    """Refuse an empty, repeated or negative list of seeds."""
+    seeds = list(seeds)
+    require(len(seeds) >= 1, "seeds is empty; give at least one seed")
+    for s in seeds:
+        require(
+            isinstance(s, int) and not isinstance(s, bool) and s >= 0,
+            f"seeds must be integers >= 0, got {s!r}",
+        )
+    repeated = sorted({s for s in seeds if seeds.count(s) > 1})
+    require(
+        not repeated,
+        f"seeds repeat {', '.join(map(str, repeated))}; each seed once",
+    )
+    return seeds

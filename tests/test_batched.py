@@ -1,0 +1,240 @@
+"""Many seeds in one process: each batched learner is its own seed's run.
+
+The equivalence tests run, in float64, K=3 single-seed agents and one
+batched learner over the same three seeds on the same batches for 50
+updates, and compare every seed's parameters, target networks,
+temperature and logged metrics to 1e-9.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from rlteach import RLTeachError, targets
+from rlteach.agents import batched_offpolicy as bo
+from rlteach.agents import ddpg, sac
+from rlteach.replay.base import Batch
+from rlteach.training import batched
+
+SEEDS = [3, 0, 11]
+OBS, ACT, B = 5, 2, 16
+UPDATES = 50
+TOL = 1e-9
+
+
+def as_float64(agent) -> None:
+    """Turn an agent's networks (and temperature) to float64 in place.
+
+    The optimizers keep their parameters (module conversion keeps them);
+    buffers are new tensors, so the target pairs are matched again."""
+    for name in (
+        "policy",
+        "critic",
+        "critic_target",
+        "actor",
+        "actor_target",
+    ):
+        if hasattr(agent, name):
+            getattr(agent, name).double()
+    if hasattr(agent, "log_alpha"):
+        agent.log_alpha.data = agent.log_alpha.data.double()
+    if hasattr(agent, "_actor_loss"):
+        agent._actor_loss = agent._actor_loss.double()
+        agent.actor_pair = targets.TargetPair(agent.actor_target, agent.actor)
+    agent.critic_pair = targets.TargetPair(agent.critic_target, agent.critic)
+
+
+def batches_for(seed: int, n: int) -> list[Batch]:
+    """n float64 batches of random transitions, different per seed."""
+    g = np.random.default_rng(1000 + seed)
+    out = []
+    for _ in range(n):
+        done = (g.random(B) < 0.2).astype(np.float64)
+        out.append(
+            Batch(
+                obs=torch.from_numpy(g.normal(size=(B, OBS))),
+                action=torch.from_numpy(g.uniform(-1, 1, (B, ACT))),
+                reward=torch.from_numpy(g.normal(size=B)),
+                next_obs=torch.from_numpy(g.normal(size=(B, OBS))),
+                done=torch.from_numpy(done),
+                discount=torch.from_numpy(0.99 * (1 - done)),
+                weights=torch.ones(B, dtype=torch.float64),
+                indices=np.arange(B),
+            )
+        )
+    return out
+
+
+def single_runs(make_agent, cfg_of):
+    """Each seed alone: its agent built under its seed, then 50 updates
+    with the global generator carrying on from there."""
+    out = []
+    for seed in SEEDS:
+        torch.manual_seed(seed)
+        agent = make_agent(cfg_of(seed))
+        as_float64(agent)
+        metrics = [agent.update(b) for b in batches_for(seed, UPDATES)]
+        out.append((agent, torch.stack(metrics)))
+    return out
+
+
+def batched_run(make_agent, cfg_of, cls):
+    agents, streams = [], batched.Streams()
+    for seed in SEEDS:
+        torch.manual_seed(seed)
+        agent = make_agent(cfg_of(seed))
+        as_float64(agent)
+        agents.append(agent)
+        streams.capture()
+    torch.manual_seed(12345)  # the global generator is not used
+    learner = cls(agents, streams)
+    per_seed = [batches_for(seed, UPDATES) for seed in SEEDS]
+    metrics = [
+        learner.update([per_seed[k][i] for k in range(len(SEEDS))])
+        for i in range(UPDATES)
+    ]
+    return learner, agents, torch.stack(metrics, dim=1)  # [K, U, M]
+
+
+def assert_same_state(single, batched_agent, learner) -> None:
+    learner.sync()
+    a, b = single.state_dict(), batched_agent.state_dict()
+    assert a.keys() == b.keys()
+    for key in a:
+        if key in ("agent_rng",):
+            continue
+        compare(a[key], b[key], key)
+
+
+def compare(x, y, where: str) -> None:
+    if isinstance(x, dict):
+        assert x.keys() == y.keys(), where
+        for key in x:
+            compare(x[key], y[key], f"{where}.{key}")
+    elif isinstance(x, list | tuple):
+        assert len(x) == len(y), where
+        for i, (u, v) in enumerate(zip(x, y, strict=True)):
+            compare(u, v, f"{where}[{i}]")
+    elif isinstance(x, torch.Tensor):
+        assert x.shape == y.shape, where
+        diff = (x.double() - y.double()).abs().max().item() if x.numel() else 0
+        assert diff <= TOL, f"{where}: {diff}"
+    else:
+        assert x == y, where
+
+
+def check_equivalent(make_agent, cfg_of, cls) -> None:
+    singles = single_runs(make_agent, cfg_of)
+    learner, agents, metrics = batched_run(make_agent, cfg_of, cls)
+    for k, (single, single_metrics) in enumerate(singles):
+        gap = (metrics[k] - single_metrics).abs().max().item()
+        assert gap <= TOL, f"seed {SEEDS[k]}: metrics differ by {gap}"
+        assert_same_state(single, agents[k], learner)
+    # the seeds really are different learners
+    p0 = next(agents[0].critic.parameters())
+    p1 = next(agents[1].critic.parameters())
+    assert not torch.allclose(p0, p1)
+
+
+def sac_agent(cfg):
+    return sac.SACAgent(cfg, OBS, ACT)
+
+
+def ddpg_agent(cfg):
+    return ddpg.DDPGAgent(cfg, OBS, ACT)
+
+
+SAC_CASES = {
+    "fixed-alpha": dict(alpha=0.2),
+    "learned-alpha": dict(alpha="auto"),
+    "hard-targets-noisy": dict(
+        alpha="auto", target_update="hard", target_update_every=7,
+        noisy=True,
+    ),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("case", list(SAC_CASES))
+def test_batched_sac_equals_each_seed(case):
+    def cfg_of(seed):
+        return sac.make_config(
+            "pendulum", seed=seed, hidden=(32, 32), **SAC_CASES[case]
+        )
+
+    check_equivalent(sac_agent, cfg_of, bo.BatchedSAC)
+
+
+DDPG_CASES = {
+    "ddpg": dict(algo="ddpg"),
+    "td3": dict(algo="td3", policy_delay=3),
+    "td3-hard-noisy": dict(
+        algo="td3", target_update="hard", target_update_every=5,
+        noisy=True,
+    ),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("case", list(DDPG_CASES))
+def test_batched_ddpg_td3_equals_each_seed(case):
+    def cfg_of(seed):
+        return ddpg.make_config(
+            "pendulum", seed=seed, hidden=(32, 32), **DDPG_CASES[case]
+        )
+
+    check_equivalent(ddpg_agent, cfg_of, bo.BatchedDDPG)
+
+
+def test_agents_see_the_stacked_parameters():
+    """After a batched step, each agent's own module holds its seed's
+    new values (they are views), so acting uses the trained network."""
+    agents, streams = [], batched.Streams()
+    for seed in SEEDS:
+        torch.manual_seed(seed)
+        agents.append(sac_agent(sac.make_config("pendulum", seed=seed)))
+        streams.capture()
+    before = [a.policy.net[0].weight.clone() for a in agents]
+    learner = bo.BatchedSAC(agents, streams)
+    learner.update([b.to("cpu") for b in float32(batches_for(0, 3))])
+    for k, agent in enumerate(agents):
+        w = agent.policy.net[0].weight
+        assert (
+            w.data_ptr() == learner.policy.params["net.0.weight"][k].data_ptr()
+        )
+        assert not torch.equal(w, before[k])
+
+
+def float32(batches):
+    out = []
+    for b in batches:
+        out.append(
+            Batch(
+                obs=b.obs.float(), action=b.action.float(),
+                reward=b.reward.float(), next_obs=b.next_obs.float(),
+                done=b.done.float(), discount=b.discount.float(),
+                weights=b.weights.float(), indices=b.indices,
+            )
+        )  # fmt: skip
+    return out[:1] * len(SEEDS)
+
+
+@pytest.mark.parametrize(
+    "text, seeds",
+    [("0,1,2,3", [0, 1, 2, 3]), ("0-3", [0, 1, 2, 3]), ("5", [5]),
+     ("0-2,7", [0, 1, 2, 7]), (" 4 , 2 ", [4, 2])],
+)  # fmt: skip
+def test_parse_seeds(text, seeds):
+    assert batched.parse_seeds(text) == seeds
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [("", "empty"), ("0,0", "repeat 0"), ("0-3,2", "repeat 2"),
+     ("-1", "negative"), ("1,-2", "negative"), ("3-1", "backwards"),
+     ("a", "malformed"), ("1,,2", "malformed"), ("0-", "malformed"),
+     ("1.5", "malformed")],
+)  # fmt: skip
+def test_parse_seeds_refuses_bad_lists(text, message):
+    with pytest.raises(RLTeachError, match=message):
+        batched.parse_seeds(text)
