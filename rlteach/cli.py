@@ -38,6 +38,7 @@ examples:
   rlteach train dqn --preset cartpole
   rlteach train dqn --preset pong --variant rainbow
   rlteach train sac --env Hopper-v5 --preset seed --alpha auto
+  rlteach train sac --env Hopper-v5 --preset seed --seeds 0-3
   rlteach eval runs/dqn-CartPole-v1-nature-s0 --episodes 10
   rlteach render runs/dqn-CartPole-v1-nature-s0 --out cartpole.mp4
 """
@@ -66,7 +67,8 @@ def cmd_train(argv: list[str]) -> int:
     if not argv or argv[0] in ("-h", "--help"):
         print(
             "usage: rlteach train {dqn,sac,ddpg,td3} [--preset NAME] "
-            "[--variant NAME] [--env ID] [--resume] [config flags]\n"
+            "[--variant NAME] [--env ID] [--seeds 0,1,2 | 0-7] [--resume] "
+            "[config flags]\n"
             "`rlteach train ALGO --help` lists the config flags."
         )
         return 0 if argv else 2
@@ -80,6 +82,17 @@ def cmd_train(argv: list[str]) -> int:
     preset, rest = _pop_option(rest, "--preset")
     variant, rest = _pop_option(rest, "--variant")
     env, rest = _pop_option(rest, "--env")
+    seeds_text, rest = _pop_option(rest, "--seeds")
+    seeds = None
+    if seeds_text is not None:
+        from rlteach.training.batched import parse_seeds
+
+        seeds = parse_seeds(seeds_text)
+        if algo == "dqn":
+            raise RLTeachError(
+                "--seeds is not available for dqn yet (sac, td3 and ddpg "
+                "have it); train one seed per process with --seed"
+            )
     resume = "--resume" in rest
     rest = [a for a in rest if a != "--resume"]
     kwargs = {}
@@ -103,10 +116,14 @@ def cmd_train(argv: list[str]) -> int:
         prog=f"rlteach train {algo}",
         description=(
             f"Train {algo}. Defaults shown are those of the chosen preset "
-            "(and variant); --preset, --variant, --env and --resume are "
-            "also accepted."
+            "(and variant); --preset, --variant, --env, --resume and "
+            "--seeds (sac, td3, ddpg: K seeds in one process, e.g. 0,1,2 "
+            "or 0-7) are also accepted."
         ),
     )
+    if seeds is not None:
+        print(module.train(cfg, resume=resume, seeds=seeds).message())
+        return 0
     record = module.train(cfg, resume=resume)
     print(
         f"run folder: {record.run_dir}\n"

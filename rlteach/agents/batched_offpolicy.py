@@ -458,6 +458,7 @@ class _Lane:
         self.live = True
         self.finished = False
         self.diverged_at: int | None = None
+        self.stop_step: int | None = None  # when it stopped before the end
         self.log: CSVLogger | None = None
 
     def reset(self) -> None:
@@ -583,6 +584,8 @@ def _resume(lanes: list[_Lane], streams: Streams) -> tuple[int, dict]:
         lane.eval_means = list(ckpt["eval_means"])
         lane.finished = bool(ckpt.get("finished", False))
         pending[lane.k] = list(ckpt["episode_actions"].numpy())
+        lane.metric_sum.copy_(ckpt["metric_sum"])
+        lane.n_updates = int(ckpt["n_updates"])
     require(
         len(steps) == 1,
         f"the seeds' checkpoints are at different steps {sorted(steps)}; "
@@ -616,6 +619,9 @@ def _save(lane: _Lane, step: int, final: bool = False) -> None:
         "eval_steps": lane.eval_steps,
         "eval_means": lane.eval_means,
         "episode_actions": torch.from_numpy(actions),
+        # the metrics averaged into the next log row, so far
+        "metric_sum": lane.metric_sum.cpu(),
+        "n_updates": lane.n_updates,
         "finished": lane.finished,
     }
     if cfg.save_replay:
@@ -662,6 +668,7 @@ def _loop(cfg, seeds, lanes, learner, streams, step, stop_at) -> SeedRuns:
         ):
             run_eval(lane)
         lane.finished, lane.live = True, False
+        lane.stop_step = step
         save_all([lane], final=True)
 
     def save_all(which, final: bool = False) -> None:
@@ -704,6 +711,7 @@ def _loop(cfg, seeds, lanes, learner, streams, step, stop_at) -> SeedRuns:
                         continue
                     if not finite[lane.k]:
                         lane.live, lane.diverged_at = False, step
+                        lane.stop_step = step
                         continue
                     lane.metric_sum += metrics[lane.k]
                     lane.n_updates += 1
@@ -758,7 +766,7 @@ def _loop(cfg, seeds, lanes, learner, streams, step, stop_at) -> SeedRuns:
             run_dir=lane.run.path,
             algo=lane.algo,
             env_id=cfg.env_id,
-            steps=step,
+            steps=step if lane.stop_step is None else lane.stop_step,
             episodes=lane.episode,
             eval_steps=lane.eval_steps,
             eval_means=lane.eval_means,

@@ -1,0 +1,178 @@
+"""Many-seed training runs: folders, resume, divergence, the CLI."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from rlteach import cli
+from rlteach.agents import batched_offpolicy as bo
+from rlteach.agents import ddpg, load_agent, sac
+from rlteach.training.checkpoint import load_checkpoint
+from rlteach.training.run import read_log
+
+TINY = dict(
+    total_steps=240,
+    learning_starts=60,
+    batch_size=16,
+    buffer_size=1_000,
+    hidden=(16, 16),
+    max_episode_steps=50,
+    eval_every_episodes=2,
+    eval_episodes=1,
+    checkpoint_every=1_000,
+    save_replay=True,
+    progress=False,
+)
+
+
+def tiny_sac(tmp_path, name="run", **overrides):
+    values = dict(TINY, run_dir=str(tmp_path / name))
+    values.update(overrides)
+    return sac.make_config("pendulum", **values)
+
+
+def test_two_seeds_write_two_ordinary_run_folders(tmp_path):
+    result = sac.train(tiny_sac(tmp_path), seeds=[0, 1])
+    assert isinstance(result, bo.SeedRuns) and len(result) == 2
+    assert not result.diverged
+    for seed, record in zip([0, 1], result, strict=True):
+        assert record.run_dir == tmp_path / f"run-s{seed}"
+        config = json.loads((record.run_dir / "config.json").read_text())
+        assert config["seed"] == seed
+        assert record.steps == 240 and record.episodes == 240 // 50
+        rows = read_log(record.run_dir / "log.csv")
+        assert any(r.get("critic1_loss") not in (None, "") for r in rows)
+        agent = load_agent(record.run_dir)
+        assert isinstance(agent, sac.SACAgent)
+        # the loaded final weights are the trained learner's
+        torch.testing.assert_close(
+            agent.policy.state_dict(), record.agent.policy.state_dict()
+        )
+    a, b = (load_agent(r.run_dir) for r in result)
+    assert not torch.equal(a.policy.net[0].weight, b.policy.net[0].weight), (
+        "the two seeds trained the same network"
+    )
+    assert "seed 0" in result.message() and "seed 1" in result.message()
+
+
+def run_logs(result):
+    return [(r.run_dir / "log.csv").read_text() for r in result]
+
+
+def final_params(result):
+    return [load_checkpoint(r.run_dir / "checkpoints/final.pt")["agent"]
+            for r in result]  # fmt: skip
+
+
+def assert_states_equal(a, b):
+    if isinstance(a, dict):
+        assert a.keys() == b.keys()
+        for k in a:
+            assert_states_equal(a[k], b[k])
+    elif isinstance(a, torch.Tensor):
+        assert torch.equal(a, b)
+    elif isinstance(a, list | tuple):
+        for u, v in zip(a, b, strict=True):
+            assert_states_equal(u, v)
+    else:
+        assert a == b
+
+
+@pytest.mark.parametrize("algo", ["sac", "td3"])
+def test_killed_and_resumed_batched_run_is_bitwise_the_same(tmp_path, algo):
+    def cfg(name):
+        if algo == "sac":
+            return tiny_sac(tmp_path, name, alpha="auto")
+        values = dict(TINY, run_dir=str(tmp_path / name), algo="td3")
+        return ddpg.make_config("pendulum", **values)
+
+    train = sac.train if algo == "sac" else ddpg.train
+    whole = train(cfg("whole"), seeds=[0, 2])
+    # stop mid-episode (not a multiple of the 50-step episodes)
+    part = train(cfg("split"), seeds=[0, 2], stop_at=137)
+    assert [r.steps for r in part] == [137, 137]
+    assert not (part[0].run_dir / "checkpoints/final.pt").exists()
+    resumed = train(cfg("split"), seeds=[0, 2], resume=True)
+    assert [r.steps for r in resumed] == [240, 240]
+    assert run_logs_without_speed(whole) == run_logs_without_speed(resumed)
+    for a, b in zip(final_params(whole), final_params(resumed), strict=True):
+        assert_states_equal(a, b)
+
+
+def run_logs_without_speed(result):
+    out = []
+    for r in result:
+        rows = read_log(r.run_dir / "log.csv")
+        out.append([{k: v for k, v in row.items() if k != "steps_per_sec"}
+                    for row in rows])  # fmt: skip
+    return out
+
+
+class PoisonSeed(bo.BatchedSAC):
+    """Seed index 1's critic turns non-finite at its 20th update."""
+
+    def update(self, batches):
+        metrics = super().update(batches)
+        if self.agents[0].gradient_steps == 20:
+            with torch.no_grad():
+                next(iter(self.critic.params.values()))[1].fill_(np.nan)
+        return metrics
+
+
+def test_a_diverged_seed_stops_and_the_others_go_on(tmp_path, monkeypatch):
+    monkeypatch.setattr(bo, "BatchedSAC", PoisonSeed)
+    result = sac.train(tiny_sac(tmp_path), seeds=[4, 5, 6])
+    assert list(result.diverged) == [5]
+    stopped = result.diverged[5]
+    assert 60 < stopped < 240
+    assert result[1].steps == stopped
+    assert not (result[1].run_dir / "checkpoints/final.pt").exists()
+    for r in (result[0], result[2]):
+        assert r.steps == 240
+        assert (r.run_dir / "checkpoints/final.pt").exists()
+        rows = read_log(r.run_dir / "log.csv")
+        losses = [float(x["critic1_loss"]) for x in rows
+                  if x.get("critic1_loss") not in (None, "")]  # fmt: skip
+        assert losses and np.all(np.isfinite(losses))
+    message = result.message()
+    assert f"seed 5 (step {stopped})" in message
+
+
+def test_cli_trains_two_seeds_then_eval_and_plot_read_them(tmp_path, capsys):
+    run = tmp_path / "cli"
+    argv = ["train", "sac", "--preset", "pendulum", "--seeds", "0,1",
+            "--total-steps", "150", "--learning-starts", "60",
+            "--batch-size", "16", "--hidden", "16", "16",
+            "--max-episode-steps", "50", "--eval-episodes", "1",
+            "--no-progress", "--run-dir", str(run)]  # fmt: skip
+    assert cli.main(argv) == 0
+    out = capsys.readouterr().out
+    assert "seed 0" in out and "seed 1" in out
+    folders = [tmp_path / "cli-s0", tmp_path / "cli-s1"]
+    for folder in folders:
+        assert cli.main(["eval", str(folder), "--episodes", "1"]) == 0
+    assert "mean return" in capsys.readouterr().out
+    png = tmp_path / "curve.png"
+    assert cli.main(["plot", *map(str, folders), "--out", str(png)]) == 0
+    assert png.stat().st_size > 0
+
+
+@pytest.mark.parametrize(
+    "seeds, message",
+    [("", "empty"), ("1,1", "repeat 1"), ("-3", "negative"),
+     ("2-0", "backwards"), ("x", "malformed")],
+)  # fmt: skip
+def test_cli_refuses_bad_seed_lists(seeds, message, capsys):
+    assert cli.main(["train", "sac", "--seeds", seeds]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and message in err
+    assert err.count("\n") == 1 and "Traceback" not in err
+
+
+def test_cli_seeds_for_dqn_is_refused_until_batched(capsys):
+    assert cli.main(["train", "dqn", "--seeds", "0,1"]) == 2
+    assert "dqn" in capsys.readouterr().err
