@@ -88,11 +88,6 @@ def cmd_train(argv: list[str]) -> int:
         from rlteach.training.batched import parse_seeds
 
         seeds = parse_seeds(seeds_text)
-        if algo == "dqn":
-            raise RLTeachError(
-                "--seeds is not available for dqn yet (sac, td3 and ddpg "
-                "have it); train one seed per process with --seed"
-            )
     resume = "--resume" in rest
     rest = [a for a in rest if a != "--resume"]
     kwargs = {}
@@ -117,8 +112,8 @@ def cmd_train(argv: list[str]) -> int:
         description=(
             f"Train {algo}. Defaults shown are those of the chosen preset "
             "(and variant); --preset, --variant, --env, --resume and "
-            "--seeds (sac, td3, ddpg: K seeds in one process, e.g. 0,1,2 "
-            "or 0-7) are also accepted."
+            "--seeds (K seeds in one process, e.g. 0,1,2 or 0-7) are also "
+            "accepted."
         ),
     )
     if seeds is not None:

@@ -238,3 +238,141 @@ def test_parse_seeds(text, seeds):
 def test_parse_seeds_refuses_bad_lists(text, message):
     with pytest.raises(RLTeachError, match=message):
         batched.parse_seeds(text)
+
+
+# -- DQN ---------------------------------------------------------------------
+
+N_ACTIONS = 3
+
+
+def dqn_batches(seed: int, n: int, weighted: bool) -> list[Batch]:
+    g = np.random.default_rng(2000 + seed)
+    out = []
+    for _ in range(n):
+        done = (g.random(B) < 0.2).astype(np.float64)
+        k = g.integers(1, 4, B)  # n-step windows of 1..3 steps
+        weights = g.uniform(0.1, 1.0, B) if weighted else np.ones(B)
+        out.append(
+            Batch(
+                obs=torch.from_numpy(g.normal(size=(B, OBS))),
+                action=torch.from_numpy(g.integers(0, N_ACTIONS, B)),
+                reward=torch.from_numpy(g.normal(size=B) * 3),
+                next_obs=torch.from_numpy(g.normal(size=(B, OBS))),
+                done=torch.from_numpy(done),
+                discount=torch.from_numpy(0.99**k * (1 - done)),
+                weights=torch.from_numpy(weights),
+                indices=np.arange(B),
+            )
+        )
+    return out
+
+
+def dqn_float64(agent) -> None:
+    agent.q_net.double()
+    agent.target_net.double()
+    agent.target_pair = targets.TargetPair(agent.target_net, agent.q_net)
+    if agent.z is not None:
+        agent.z = agent.z.double()
+
+
+DQN_CASES = {
+    "nature": {},
+    "double": dict(double=True),
+    "dueling": dict(dueling=True),
+    "noisy": dict(noisy=True),
+    "per": dict(prioritized=True),
+    "c51": dict(distributional=True),
+    "c51-double-per": dict(distributional=True, double=True, prioritized=True),
+    "nstep": dict(n_step=3),
+    "soft-targets": dict(target_update="soft", tau=0.05),
+    "rainbow": dict(
+        double=True, dueling=True, noisy=True, prioritized=True, n_step=3,
+        distributional=True,
+    ),
+}  # fmt: skip
+HARD_EVERY = 7
+
+
+@pytest.mark.parametrize("case", list(DQN_CASES))
+def test_batched_dqn_equals_each_seed(case, monkeypatch):
+    from rlteach.agents import batched_dqn, dqn
+    from rlteach.nets.torsos import MLPTorso
+
+    # the MLP torso casts observations to float32; here, to float64
+    monkeypatch.setattr(
+        MLPTorso, "forward", lambda self, obs: self.layers(obs.double())
+    )
+
+    flags = DQN_CASES[case]
+    weighted = flags.get("prioritized", False)
+
+    def build(seed):
+        torch.manual_seed(seed)
+        cfg = dqn.make_config(
+            "cartpole", seed=seed, hidden=24, mlp_torso=(24,), n_atoms=11,
+            v_min=-10.0, v_max=10.0, max_grad_norm=1.0, **flags,
+        )  # fmt: skip
+        agent = dqn.DQNAgent(cfg, (OBS,), N_ACTIONS)
+        dqn_float64(agent)
+        return agent
+
+    def hard(i, copy):
+        if flags.get("target_update", "hard") == "hard":
+            if (i + 1) % HARD_EVERY == 0:
+                copy()
+
+    singles = []
+    for seed in SEEDS:
+        agent = build(seed)
+        rows = []
+        for i, b in enumerate(dqn_batches(seed, UPDATES, weighted)):
+            loss, priority, q_mean = agent.update(b)
+            rows.append(torch.cat([loss[None], q_mean[None], priority]))
+            hard(i, agent.target_pair.hard_update)
+        singles.append((agent, torch.stack(rows)))
+
+    agents, streams = [], batched.Streams()
+    for seed in SEEDS:
+        agents.append(build(seed))
+        streams.capture()
+    torch.manual_seed(12345)
+    learner = batched_dqn.BatchedDQN(agents, streams)
+    per_seed = [dqn_batches(s, UPDATES, weighted) for s in SEEDS]
+    rows = []
+    for i in range(UPDATES):
+        loss, priority, q_mean = learner.update([p[i] for p in per_seed])
+        rows.append(torch.cat([loss[:, None], q_mean[:, None], priority], 1))
+        hard(i, learner.hard_update)
+    rows = torch.stack(rows, dim=1)  # [K, U, 2 + B]
+    learner.sync()
+    for k, (single, single_rows) in enumerate(singles):
+        gap = (rows[k] - single_rows).abs().max().item()
+        assert gap <= TOL, f"seed {SEEDS[k]}: loss/priority differ by {gap}"
+        a, b = single.state_dict(), agents[k].state_dict()
+        for key in ("q_net", "target_net", "optimizer"):
+            compare(a[key], b[key], key)
+        assert a["gradient_steps"] == b["gradient_steps"] == UPDATES
+    assert not torch.allclose(
+        next(agents[0].q_net.parameters()), next(agents[1].q_net.parameters())
+    )
+
+
+def test_per_seed_gradient_clipping_matches_torch():
+    """Each seed is clipped by its own norm (one seed clipped, one not)."""
+    g = torch.Generator().manual_seed(0)
+    shapes = [(4, 3), (3,), (2, 2, 2)]
+    stacked = [torch.zeros(2, *s, requires_grad=True) for s in shapes]
+    grads = [torch.randn(2, *s, generator=g) for s in shapes]
+    grads = [torch.stack([x[0] * 10, x[1] * 0.01]) for x in grads]
+    for p, gr in zip(stacked, grads, strict=True):
+        p.grad = gr.clone()
+    norms = batched.clip_grad_norms(stacked, 1.0)
+    for k in range(2):
+        singles = [torch.zeros(s, requires_grad=True) for s in shapes]
+        for p, gr in zip(singles, grads, strict=True):
+            p.grad = gr[k].clone()
+        norm = torch.nn.utils.clip_grad_norm_(singles, 1.0)
+        assert torch.allclose(norms[k], norm)
+        for p, q in zip(singles, stacked, strict=True):
+            assert torch.allclose(p.grad, q.grad[k], rtol=0, atol=1e-7)
+    assert norms[0] > 1.0 > norms[1]

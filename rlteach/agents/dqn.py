@@ -594,7 +594,10 @@ def make_replay(cfg: DQNConfig, obs_space, atari: bool):
 
 
 def train(
-    cfg: DQNConfig, resume: bool = False, stop_at: int | None = None
+    cfg: DQNConfig,
+    resume: bool = False,
+    stop_at: int | None = None,
+    seeds: list[int] | None = None,
 ) -> RunRecord:
     """Train a DQN-family agent and write its run folder.
 
@@ -604,7 +607,15 @@ def train(
     replay it restarts from an empty buffer). ``stop_at`` ends this call
     at the first episode end at or after that step, with a checkpoint, as
     if the run had been interrupted there: resume it later.
+
+    With ``seeds``, K learners train in this process as one batched
+    computation, one run folder each
+    (:func:`rlteach.agents.batched_dqn.train_dqn_seeds`).
     """
+    if seeds is not None:
+        from rlteach.agents.batched_dqn import train_dqn_seeds
+
+        return train_dqn_seeds(cfg, seeds, resume, stop_at)
     cfg.validate()
     if cfg.threads:
         torch.set_num_threads(cfg.threads)

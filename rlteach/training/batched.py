@@ -208,6 +208,27 @@ def stack_batches(batches: Sequence[Any], device: torch.device) -> Any:
     return out
 
 
+def clip_grad_norms(params: Sequence[Tensor], max_norm: float) -> Tensor:
+    r"""Each seed's gradient clipped to global norm ``max_norm``, apart.
+
+    ``params`` are stacked ``[K, ...]`` parameters. Seed k's norm is
+    :math:`\lVert g_k \rVert` over all its tensors, and its gradients
+    are scaled by :math:`\min(1, c / (\lVert g_k \rVert + 10^{-6}))`,
+    the coefficient of :func:`torch.nn.utils.clip_grad_norm_` (and of
+    :func:`rlteach.agents.dqn.clip_grad_norm`). Returns the norms [K].
+    """
+    grads = [p.grad for p in params if p.grad is not None]
+    norms = torch.stack(
+        [torch.linalg.vector_norm(g.flatten(1), 2, dim=1) for g in grads],
+        dim=1,
+    )
+    total = torch.linalg.vector_norm(norms, 2, dim=1)
+    coef = (max_norm / (total + 1e-6)).clamp(max=1.0)
+    for g in grads:
+        g.mul_(coef.view(-1, *([1] * (g.dim() - 1))))
+    return total
+
+
 def finite_rows(metrics: Tensor) -> list[bool]:
     """Per seed, whether every logged quantity of its update is finite.
 
