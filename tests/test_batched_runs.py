@@ -173,6 +173,74 @@ def test_cli_refuses_bad_seed_lists(seeds, message, capsys):
     assert err.count("\n") == 1 and "Traceback" not in err
 
 
-def test_cli_seeds_for_dqn_is_refused_until_batched(capsys):
-    assert cli.main(["train", "dqn", "--seeds", "0,1"]) == 2
-    assert "dqn" in capsys.readouterr().err
+def tiny_dqn(tmp_path, name="dqn", **overrides):
+    from rlteach.agents import dqn
+
+    values = dict(
+        total_steps=300, learning_starts=60, batch_size=16,
+        buffer_size=1_000, hidden=16, mlp_torso=(16,), n_atoms=11,
+        eval_every=150, eval_episodes=1, target_update_every=40,
+        checkpoint_every=1_000, save_replay=True, progress=False,
+        run_dir=str(tmp_path / name),
+    )  # fmt: skip
+    values.update(overrides)
+    return dqn.make_config("cartpole", **values)
+
+
+def test_dqn_rainbow_seeds_resume_bitwise(tmp_path):
+    """Rainbow (PER priorities per seed, noisy nets, C51, n-step) over
+    two seeds, killed mid-episode and resumed, equals the whole run."""
+    from rlteach.agents import dqn
+
+    flags = dict(dqn.VARIANTS["rainbow"])
+    whole = dqn.train(tiny_dqn(tmp_path, "whole", **flags), seeds=[1, 2])
+    assert [r.steps for r in whole] == [300, 300]
+    assert [r.eval_steps for r in whole] == [[150, 300], [150, 300]]
+    part = dqn.train(
+        tiny_dqn(tmp_path, "split", **flags), seeds=[1, 2], stop_at=173
+    )
+    assert [r.steps for r in part] == [173, 173]
+    resumed = dqn.train(
+        tiny_dqn(tmp_path, "split", **flags), seeds=[1, 2], resume=True
+    )
+    assert run_logs_without_speed(whole) == run_logs_without_speed(resumed)
+    for a, b in zip(final_params(whole), final_params(resumed), strict=True):
+        assert_states_equal(a, b)
+    a, b = (load_agent(r.run_dir) for r in whole)
+    assert isinstance(a, dqn.DQNAgent)
+    assert not torch.equal(
+        next(a.q_net.parameters()), next(b.q_net.parameters())
+    )
+
+
+def test_cli_dqn_seeds_range(tmp_path, capsys):
+    run = tmp_path / "c"
+    argv = [
+        "train",
+        "dqn",
+        "--preset",
+        "cartpole",
+        "--seeds",
+        "0-1",
+        "--total-steps",
+        "120",
+        "--learning-starts",
+        "50",
+        "--batch-size",
+        "8",
+        "--eval-every",
+        "120",
+        "--eval-episodes",
+        "1",
+        "--no-progress",
+        "--run-dir",
+        str(run),
+    ]
+    # fmt: skip
+    assert cli.main(argv) == 0
+    assert "seed 1" in capsys.readouterr().out
+    for seed in (0, 1):
+        folder = tmp_path / f"c-s{seed}"
+        config = json.loads((folder / "config.json").read_text())
+        assert config["seed"] == seed
+        assert cli.main(["eval", str(folder), "--episodes", "1"]) == 0
