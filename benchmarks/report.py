@@ -260,7 +260,53 @@ def report(folder: Path) -> str:
                 f"`pytest {' '.join(t['args'])}`: {t['seconds']:.1f} s "
                 f"wall ({t['summary']})."
             )
+    if "seeds" in r:
+        parts.append(seeds_table(r["seeds"]))
     return "\n\n".join(parts) + "\n"
+
+
+def seeds_table(record: dict) -> str:
+    """Table 8: K seeds in one process, env steps/s summed over seeds,
+    with wall and CPU-time ratios against the single-seed ``train`` and
+    SB3 (medians of same-round ratios, from the samples)."""
+    rows = []
+    by_task: dict[str, list[dict]] = {}
+    for row in record["rows"]:
+        by_task.setdefault(row["task"], []).append(row)
+    for task, task_rows in by_task.items():
+        single = next(x for x in task_rows if x["case"] == "single-seed train")
+        sb3 = next(x for x in task_rows if x["case"] == "SB3 single seed")
+        for x in task_rows:
+            s = x["samples"]
+            rows.append(
+                [
+                    task,
+                    x["case"],
+                    x["steps_per_s"],
+                    x["cpu_ms_per_step"],
+                    common.paired_ratio(single["samples"], s, "wall"),
+                    common.paired_ratio(single["samples"], s, "cpu"),
+                    common.paired_ratio(sb3["samples"], s, "wall"),
+                    common.paired_ratio(sb3["samples"], s, "cpu"),
+                ]
+            )
+    return (
+        "**8. K seeds in one process**: env steps/s summed over the K "
+        "seeds, one process, one thread; CPU ms per (seed) env step.\n\n"
+        + table(
+            [
+                "task",
+                "case",
+                "steps/s",
+                "CPU ms/step",
+                "× single",
+                "× single (CPU)",
+                "× SB3",
+                "× SB3 (CPU)",
+            ],
+            rows,
+        )  # fmt: skip
+    )
 
 
 if __name__ == "__main__":

@@ -7,7 +7,7 @@ benchmark. Results go to ``results/bench/<name>.json`` and a summary of
 the targets to ``results/bench/summary.json``. ``book/performance.md``
 explains each one and shows a measured table.
 
-    rlteach bench                    # all seven, about 7 minutes on 2 cores
+    rlteach bench                    # all eight
     rlteach bench --quick            # smaller sizes, about a minute
     rlteach bench --only sac,per     # some of them
     rlteach bench --only render      # headless MuJoCo rendering (extra)
@@ -36,6 +36,7 @@ BENCHMARKS = {
     "per": "prioritized replay sample + update at 1M capacity",
     "c51": "C51 projection, 32 x 51 atoms, vs a naive loop",
     "book": "book execution time per chapter; pytest time",
+    "seeds": "K seeds in one process (SAC Hopper, DQN CartPole, Pong)",
 }
 EXTRAS = {"render": "headless MuJoCo rendering frames/s (bench_render.py)"}
 

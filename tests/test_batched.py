@@ -291,9 +291,11 @@ DQN_CASES = {
     ),
 }  # fmt: skip
 HARD_EVERY = 7
+# the same, with the networks mapped seed by seed (as for the bf16 CNN)
+SEEDWISE = {"rainbow-seedwise": "rainbow", "nature-seedwise": "nature"}
 
 
-@pytest.mark.parametrize("case", list(DQN_CASES))
+@pytest.mark.parametrize("case", list(DQN_CASES) + list(SEEDWISE))
 def test_batched_dqn_equals_each_seed(case, monkeypatch):
     from rlteach.agents import batched_dqn, dqn
     from rlteach.nets.torsos import MLPTorso
@@ -303,7 +305,7 @@ def test_batched_dqn_equals_each_seed(case, monkeypatch):
         MLPTorso, "forward", lambda self, obs: self.layers(obs.double())
     )
 
-    flags = DQN_CASES[case]
+    flags = DQN_CASES[SEEDWISE.get(case, case)]
     weighted = flags.get("prioritized", False)
 
     def build(seed):
@@ -337,6 +339,8 @@ def test_batched_dqn_equals_each_seed(case, monkeypatch):
         streams.capture()
     torch.manual_seed(12345)
     learner = batched_dqn.BatchedDQN(agents, streams)
+    if case in SEEDWISE:
+        learner.map = batched.seedwise
     per_seed = [dqn_batches(s, UPDATES, weighted) for s in SEEDS]
     rows = []
     for i in range(UPDATES):

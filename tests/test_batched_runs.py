@@ -244,3 +244,17 @@ def test_cli_dqn_seeds_range(tmp_path, capsys):
         config = json.loads((folder / "config.json").read_text())
         assert config["seed"] == seed
         assert cli.main(["eval", str(folder), "--episodes", "1"]) == 0
+
+
+def test_seeds_benchmark_clocks_the_batched_loops():
+    """The benchmark's cases run the batched loops and clock seed 0's
+    env (timings are not asserted: they depend on the machine's load)."""
+    from benchmarks import bench_seeds
+
+    sizes = bench_seeds.SIZES["tiny"]
+    for rate in (
+        bench_seeds.sac_case(sizes["sac"], 2, 1),
+        bench_seeds.dqn_case("cartpole", sizes["cartpole"], 2, 1),
+        bench_seeds.dqn_case("cartpole", sizes["cartpole"], 0, 1),
+    ):
+        assert rate["wall"] > 0 and rate["cpu"] > 0

@@ -40,6 +40,7 @@ from rlteach.training.batched import (
     clip_grad_norms,
     finite_rows,
     optimizer_slice,
+    seedwise,
     stack_batches,
 )
 from rlteach.training.checkpoint import load_checkpoint, save_checkpoint
@@ -87,6 +88,9 @@ class BatchedDQN:
         self.target = Stacked([a.target_net for a in agents], False)
         self.pair = StackedTargets(self.target, self.q)
         self.optimizer = _adam(self.q, [a.optimizer for a in agents])
+        # vmap cannot batch the bf16 channels-last CNN: map it seed by
+        # seed (the optimizer step stays batched)
+        self.map = seedwise if first.q_net.bf16_torso else torch.vmap
 
     def _out(self, state, obs):
         return call(self.q.base, state, obs)
@@ -122,7 +126,7 @@ class BatchedDQN:
         obs = b.obs if self.atari else b.obs.float()
         next_obs = b.next_obs if self.atari else b.next_obs.float()
         action = b.action.long().reshape(len(batches), -1)
-        vmap = torch.vmap
+        vmap = self.map
         q_state, q_frozen = self.q.state(), self.q.detached()
         chooser = q_frozen if cfg.double else self.target.detached()
         if cfg.distributional:

@@ -31,6 +31,7 @@ from typing import Any
 
 import torch
 from torch import Tensor, nn
+from torch.utils._pytree import tree_flatten, tree_unflatten
 
 from rlteach.errors import RLTeachError, require
 
@@ -80,6 +81,27 @@ class Stacked:
     def tensors(self) -> list[Tensor]:
         """Parameters then buffers, in the modules' own order."""
         return list(self.params.values()) + list(self.buffers.values())
+
+
+def seedwise(fn: Any) -> Any:
+    """``torch.vmap(fn)`` computed seed by seed: slice k of every tensor
+    argument, ``fn`` on those, outputs stacked. For networks vmap cannot
+    batch (the bf16 channels-last CNN); gradients still reach the
+    stacked tensors through the slices."""
+
+    def mapped(*args: Any) -> Any:
+        leaves, spec = tree_flatten(args)
+        k = next(x.shape[0] for x in leaves if isinstance(x, Tensor))
+        outs = []
+        for i in range(k):
+            sliced = [x[i] if isinstance(x, Tensor) else x for x in leaves]
+            outs.append(fn(*tree_unflatten(sliced, spec)))
+        flat = [tree_flatten(o)[0] for o in outs]
+        _, out_spec = tree_flatten(outs[0])
+        stacked = [torch.stack(list(col)) for col in zip(*flat, strict=True)]
+        return tree_unflatten(stacked, out_spec)
+
+    return mapped
 
 
 def call(module: nn.Module, state: dict, *args: Any, **kwargs: Any) -> Any:
