@@ -44,7 +44,7 @@ from rlteach.training.batched import (
     stack_batches,
 )
 from rlteach.training.checkpoint import load_checkpoint, save_checkpoint
-from rlteach.training.evaluate import evaluate
+from rlteach.training.evaluate import evaluate_episodes
 from rlteach.training.progress import progress_bar
 from rlteach.training.run import (
     CSVLogger,
@@ -54,6 +54,7 @@ from rlteach.training.run import (
     episode_seed,
     truncate_log,
 )
+from rlteach.training.seeding import seed_streams
 
 __all__ = ["BatchedDQN", "train_dqn_seeds"]
 
@@ -208,6 +209,7 @@ class _Lane:
         from rlteach.agents.dqn import UpdateMetrics
 
         self.k, self.cfg, self.agent = k, cfg, agent
+        self.seeds = seed_streams(cfg.seed)  # as the single-seed run
         self.env, self.eval_env, self.replay, self.run = (
             env, eval_env, replay, run,
         )  # fmt: skip
@@ -225,7 +227,7 @@ class _Lane:
         self.ended = False
 
     def reset(self) -> None:
-        seed = episode_seed(self.cfg.seed, self.episode)
+        seed = episode_seed(self.seeds.env_seed, self.episode)
         self.obs, _ = self.env.reset(seed=seed)
         self.ep_return, self.actions = 0.0, []
 
@@ -270,7 +272,7 @@ def train_dqn_seeds(
             ).validate()
             env = make_env(
                 cfg_k.env_id,
-                seed=seed,
+                seed=seed_streams(seed).env_seed,
                 max_episode_steps=cfg.max_episode_steps,
             )
             try:
@@ -279,7 +281,7 @@ def train_dqn_seeds(
                 env.close()
                 raise
             eval_env = make_env(
-                cfg_k.env_id, seed=seed + 10_000, for_eval=True,
+                cfg_k.env_id, seed=seed_streams(seed).eval_seed, for_eval=True,
                 max_episode_steps=cfg.max_episode_steps,
             )  # fmt: skip
             torch.manual_seed(seed)
@@ -468,17 +470,22 @@ def _loop(cfg, seeds, lanes, learner, streams, step, stop_at) -> SeedRuns:
             if cfg.eval_episodes and step % cfg.eval_every == 0:
                 agent = lane.agent
                 with streams.use(lane.k):
-                    mean, std, _ = evaluate(
+                    result = evaluate_episodes(
                         lane.eval_env,
                         lambda o, a=agent: a.act(o, explore=False),
                         cfg.eval_episodes,
-                        seed=lane.cfg.seed + 10_000,
+                        seed=lane.seeds.eval_seed,
                         max_steps=cfg.eval_max_steps,
+                        epsilon=cfg.eval_epsilon,
+                        rng=lane.seeds.eval_rng(),
                     )
+                mean = result.mean
                 lane.eval_steps.append(step)
                 lane.eval_means.append(mean)
-                row = dict(step=step, episode=lane.episode, eval_mean=mean,
-                           eval_std=std, epsilon=eps)  # fmt: skip
+                row = dict(
+                    step=step, episode=lane.episode, eval_mean=mean,
+                    eval_std=result.std, eval_cut=result.n_cut, epsilon=eps,
+                )  # fmt: skip
                 row.update(lane.metrics.pop())
                 beta(lane, row)
                 lane.log.log(**row)

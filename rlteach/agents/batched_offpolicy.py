@@ -45,7 +45,7 @@ from rlteach.training.batched import (
     stack_batches,
 )
 from rlteach.training.checkpoint import load_checkpoint, save_checkpoint
-from rlteach.training.evaluate import evaluate
+from rlteach.training.evaluate import evaluate_episodes
 from rlteach.training.progress import progress_bar
 from rlteach.training.run import (
     CSVLogger,
@@ -55,6 +55,7 @@ from rlteach.training.run import (
     episode_seed,
     truncate_log,
 )
+from rlteach.training.seeding import seed_streams
 
 __all__ = ["BatchedDDPG", "BatchedSAC", "SeedRuns", "train_seeds"]
 
@@ -442,6 +443,7 @@ class _Lane:
 
     def __init__(self, k, cfg, agent, env, eval_env, replay, run, algo):
         self.k, self.cfg, self.agent = k, cfg, agent
+        self.seeds = seed_streams(cfg.seed)  # as the single-seed run
         self.env, self.eval_env, self.replay = env, eval_env, replay
         self.run, self.algo = run, algo
         self.episode = 0
@@ -462,7 +464,7 @@ class _Lane:
         self.log: CSVLogger | None = None
 
     def reset(self) -> None:
-        seed = episode_seed(self.cfg.seed, self.episode)
+        seed = episode_seed(self.seeds.env_seed, self.episode)
         self.obs, _ = self.env.reset(seed=seed)
         self.ep_return, self.ep_length, self.actions = 0.0, 0, []
 
@@ -648,18 +650,21 @@ def _loop(cfg, seeds, lanes, learner, streams, step, stop_at) -> SeedRuns:
         t = time.perf_counter()
         agent = lane.agent
         with streams.use(lane.k):
-            mean, std, _ = evaluate(
+            result = evaluate_episodes(
                 lane.eval_env,
                 lambda o: agent.act(o, explore=False),
                 cfg.eval_episodes,
-                seed=lane.cfg.seed + 10_000,
+                seed=lane.seeds.eval_seed,
                 max_steps=cfg.eval_max_steps,
             )
+        mean = result.mean
         eval_seconds += time.perf_counter() - t
         lane.eval_steps.append(step)
         lane.eval_means.append(mean)
-        lane.log.log(step=step, episode=lane.episode, eval_mean=mean,
-                     eval_std=std)  # fmt: skip
+        lane.log.log(
+            step=step, episode=lane.episode, eval_mean=mean,
+            eval_std=result.std, eval_cut=result.n_cut,
+        )  # fmt: skip
         return mean
 
     def finish(lane: _Lane) -> None:

@@ -16,24 +16,7 @@ from rlteach.replay import (
     importance_weights,
     priorities,
 )
-
-
-def chi_square_critical(df, alpha=1e-3):
-    """Upper ``alpha`` quantile of chi-square(df): scipy, else the
-    Wilson-Hilferty approximation (within 1% for df >= 5)."""
-    try:
-        from scipy.stats import chi2
-    except ImportError:
-        z = {1e-3: 3.0902, 1e-6: 4.7534}[alpha]
-        h = 2.0 / (9.0 * df)
-        return df * (1.0 - h + z * np.sqrt(h)) ** 3
-    return float(chi2.ppf(1.0 - alpha, df))
-
-
-def chi_square(counts, expected):
-    """Pearson's statistic, computed by hand."""
-    counts, expected = np.asarray(counts), np.asarray(expected)
-    return float(((counts - expected) ** 2 / expected).sum())
+from tests.stats import chi_square, chi_square_critical
 
 
 def vector_storage(capacity=32, n_step=1, seed=0):
@@ -221,6 +204,17 @@ def test_eq_per_priority_sum_tree_levels_by_fanout():
         view[0] = 1.0  # read-only
 
 
+def test_eq_per_priority_sum_tree_find_rejects_values_outside():
+    tree = SumTree(8)
+    with pytest.raises(RLTeachError, match="empty sum tree"):
+        tree.find([0.0])
+    tree.update(np.arange(4), [1.0, 2.0, 0.5, 0.25])  # total 3.75
+    assert tree.find([0.0, 3.75]).tolist() == [0, 3]  # both ends allowed
+    for bad in (-0.1, 3.76, np.nan, np.inf):
+        with pytest.raises(RLTeachError, match=r"\[0, total\]"):
+            tree.find([1.0, bad])
+
+
 def test_eq_per_priority_sum_tree_duplicate_index_keeps_last():
     tree = SumTree(4)
     tree.update([3, 3, 1, 3], [1.0, 5.0, 2.0, 7.0])
@@ -329,6 +323,12 @@ def test_eq_per_weights_beta_schedule():
     assert annealed_beta(10**6, 0.4, 1.0, 100) == pytest.approx(1.0)
     buf = PrioritizedReplay(vector_storage(4), 0.5, 0.4, 1.0, 10)
     assert buf.beta(5) == pytest.approx(0.7)
+    late = PrioritizedReplay(
+        vector_storage(4), 0.5, 0.4, 1.0, 10, beta_from=20
+    )
+    assert [late.beta(t) for t in (0, 20, 25, 30, 99)] == pytest.approx(
+        [0.4, 0.4, 0.7, 1.0, 1.0]
+    )
 
 
 def test_eq_per_weights_constructor_errors():
@@ -336,6 +336,7 @@ def test_eq_per_weights_constructor_errors():
         (dict(omega=-1.0), "omega"),
         (dict(beta_start=1.5), "beta_start"),
         (dict(beta_steps=0), "beta_steps"),
+        (dict(beta_from=-1), "beta_from"),
         (dict(eps=0.0), "eps"),
     ):
         args = dict(omega=0.5, beta_start=0.4, beta_end=1.0, beta_steps=10)
