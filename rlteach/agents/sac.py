@@ -60,6 +60,7 @@ from rlteach.training.checkpoint import (
     set_generator_state,
     set_rng_state,
 )
+from rlteach.training.device import resolve_device
 from rlteach.training.evaluate import evaluate_episodes
 from rlteach.training.progress import postfix, progress_bar
 from rlteach.training.run import (
@@ -256,19 +257,6 @@ class SACConfig(OffPolicyConfig):
 def default_run_dir(algo: str, cfg: Any) -> Path:
     env = cfg.env_id.replace("/", "-")
     return Path(cfg.run_dir or f"runs/{algo}-{env}-s{cfg.seed}")
-
-
-def resolve_device(name: str) -> torch.device:
-    """ "auto" -> cuda when available, else cpu; RLTeachError if missing."""
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name.startswith("cuda"):
-        require(
-            torch.cuda.is_available(),
-            f"device={name!r} but this torch has no CUDA device; use "
-            "device='cpu' (or 'auto')",
-        )
-    return torch.device(name)
 
 
 # The seed's hyperparameters (4.2.1), the batch size most published results
@@ -617,7 +605,10 @@ def make_replay(cfg: Any, obs_dim: int, act_dim: int) -> UniformReplay:
 
 
 def train(
-    cfg: SACConfig, resume: bool = False, stop_at: int | None = None
+    cfg: SACConfig,
+    resume: bool = False,
+    stop_at: int | None = None,
+    seeds: list[int] | None = None,
 ) -> RunRecord:
     """Train SAC and write its run folder.
 
@@ -626,7 +617,16 @@ def train(
     uninterrupted run would (when ``save_replay`` is on). ``stop_at`` ends
     this call at the first episode end at or after that step, with a
     checkpoint, as if the run had been interrupted there.
+
+    With ``seeds`` (a list of seeds), K learners train in this process
+    as one batched computation and write one run folder each
+    (:func:`rlteach.agents.batched_offpolicy.train_seeds`); the result
+    is then a :class:`~rlteach.agents.batched_offpolicy.SeedRuns`.
     """
+    if seeds is not None:
+        from rlteach.agents.batched_offpolicy import train_sac_seeds
+
+        return train_sac_seeds(cfg, seeds, resume, stop_at)
     cfg.validate()
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
