@@ -2,7 +2,9 @@
 
 Each subcommand is a thin layer over the library. A user error (an
 :class:`~rlteach.errors.RLTeachError`) prints one line, ``error: ...``,
-without a traceback, and exits with status 2.
+without a traceback, and exits with status 2; a diverging run (a
+:class:`~rlteach.training.divergence.DivergenceError`) says why and exits
+with status 3.
 """
 
 from __future__ import annotations
@@ -224,8 +226,13 @@ def main(argv: list[str] | None = None) -> int:
             f"error: unknown command {command!r}\n\n{USAGE}", file=sys.stderr
         )
         return 2
+    from rlteach.training.divergence import DivergenceError
+
     try:
         return COMMANDS[command](rest)
+    except DivergenceError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 3
     except RLTeachError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

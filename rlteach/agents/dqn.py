@@ -43,6 +43,7 @@ from rlteach.training.checkpoint import (
     set_generator_state,
     set_rng_state,
 )
+from rlteach.training.divergence import DivergenceGuard
 from rlteach.training.evaluate import evaluate
 from rlteach.training.progress import postfix, progress_bar
 from rlteach.training.run import (
@@ -625,9 +626,10 @@ def train(
         run.create(config_to_dict(cfg))
     log = CSVLogger(run.log_path, LOG_FIELDS, append=resume)
     tb = tensorboard_writer(run, cfg.tensorboard)
+    guard = DivergenceGuard(cfg.lr)
 
-    def save(final: bool = False) -> None:
-        payload = {
+    def state() -> dict:
+        return {
             "algo": ALGO,
             "config": config_to_dict(cfg),
             "env_id": cfg.env_id,
@@ -640,6 +642,11 @@ def train(
             "eval_steps": eval_steps,
             "eval_means": eval_means,
         }
+
+    def save(final: bool = False) -> None:
+        payload = state()
+        if guard.failed or not guard.snapshot(step, payload):
+            return  # never a checkpoint of a diverged run
         if cfg.save_replay:
             payload["replay"] = replay.state_dict()
         save_checkpoint(run.last_checkpoint, payload)
@@ -678,7 +685,10 @@ def train(
                 batch = replay.sample(cfg.batch_size)
             loss, priority, q_mean = agent.update(batch)
             if cfg.prioritized:
-                replay.update_priorities(batch.indices, priority.numpy())
+                priority = priority.numpy()
+                if not guard.check_array(step, priority, "TD error"):
+                    break
+                replay.update_priorities(batch.indices, priority)
             metrics.add(loss, q_mean)
         if cfg.target_update == "hard" and step % cfg.target_update_every == 0:
             agent.target_pair.hard_update()
@@ -700,6 +710,8 @@ def train(
             row.update(metrics.pop())
             if cfg.prioritized:
                 row["beta"] = replay.beta(step)
+            if not guard.check_row(step, row):
+                break
             log.log(**row)
             if tb is not None:
                 tb.add_scalar("train/episode_return", ep_return, step)
@@ -733,6 +745,8 @@ def train(
             row.update(metrics.pop())  # Atari episodes can outlast eval_every
             if cfg.prioritized:
                 row["beta"] = replay.beta(step)
+            if not guard.check_row(step, row):
+                break
             log.log(**row)
             if tb is not None:
                 tb.add_scalar("eval/mean_return", mean, step)
@@ -744,17 +758,25 @@ def train(
             next_ckpt = (
                 step // cfg.checkpoint_every + 1
             ) * cfg.checkpoint_every
+        elif episode_ended and guard.due(step):
+            guard.snapshot(step, state())  # the state a resume starts from
         bar.update(1)
+        if guard.failed:
+            break
         if solved or (stopping and episode_ended):
             break
     bar.close()
-    if step >= cfg.total_steps or solved:
+    if not guard.failed and (step >= cfg.total_steps or solved):
         save(final=True)
     log.close()
     if tb is not None:
         tb.close()
     env.close()
     eval_env.close()
+    guard.stop(
+        lambda kept: save_checkpoint(run.last_checkpoint, kept),
+        run.last_checkpoint,
+    )
     elapsed = time.perf_counter() - t0
     return RunRecord(
         run_dir=run.path,

@@ -60,6 +60,7 @@ from rlteach.training.checkpoint import (
     set_generator_state,
     set_rng_state,
 )
+from rlteach.training.divergence import DivergenceGuard
 from rlteach.training.evaluate import evaluate
 from rlteach.training.progress import postfix, progress_bar
 from rlteach.training.run import (
@@ -691,9 +692,10 @@ def train_loop(
         run.log_path, BASE_LOG_FIELDS + agent.metric_names, append=resume
     )
     tb = tensorboard_writer(run, cfg.tensorboard)
+    guard = DivergenceGuard(cfg.lr)
 
-    def save(final: bool = False) -> None:
-        payload = {
+    def state() -> dict:
+        return {
             "algo": algo,
             "config": config_to_dict(cfg),
             "env_id": cfg.env_id,
@@ -708,6 +710,11 @@ def train_loop(
             "eval_steps": eval_steps,
             "eval_means": eval_means,
         }
+
+    def save(final: bool = False) -> None:
+        payload = state()
+        if guard.failed or not guard.snapshot(step, payload):
+            return  # never a checkpoint of a diverged run
         if cfg.save_replay:
             payload["replay"] = replay.state_dict()
         save_checkpoint(run.last_checkpoint, payload)
@@ -728,6 +735,8 @@ def train_loop(
             max_steps=cfg.eval_max_steps,
         )
         eval_seconds += time.perf_counter() - t
+        if not guard.check_row(step, {"eval_mean": mean}):
+            return mean
         eval_steps.append(step)
         eval_means.append(mean)
         log.log(step=step, episode=episode, eval_mean=mean, eval_std=std)
@@ -753,6 +762,8 @@ def train_loop(
             action = agent.random_action()
         else:
             action = agent.policy_action(obs, explore=True)
+            if not guard.check_array(step, action, "action"):
+                break  # a nan action never reaches the env
         next_obs, reward, terminated, truncated, _ = env.step(
             agent.to_env(action)
         )
@@ -785,6 +796,8 @@ def train_loop(
             if n_updates:
                 means = (metric_sum / n_updates).tolist()  # the only sync
                 row.update(zip(agent.metric_names, means, strict=True))
+            if not guard.check_row(step, row):
+                break
             log.log(**row)
             if tb is not None:
                 tb.add_scalar("train/episode_return", ep_return, step)
@@ -810,19 +823,27 @@ def train_loop(
             next_ckpt = (
                 step // cfg.checkpoint_every + 1
             ) * cfg.checkpoint_every
+        elif episode_ended and guard.due(step):
+            guard.snapshot(step, state())  # the state a resume starts from
         bar.update(1)
+        if guard.failed:
+            break
         if solved or (stopping and episode_ended):
             break
-    if step >= cfg.total_steps or solved:
+    if not guard.failed and (step >= cfg.total_steps or solved):
         if cfg.eval_episodes and (not eval_steps or eval_steps[-1] != step):
             run_eval()
-        save(final=True)
+        save(final=True)  # skipped if that evaluation was not finite
     bar.close()
     log.close()
     if tb is not None:
         tb.close()
     env.close()
     eval_env.close()
+    guard.stop(
+        lambda kept: save_checkpoint(run.last_checkpoint, kept),
+        run.last_checkpoint,
+    )
     elapsed = time.perf_counter() - t0 - eval_seconds
     return RunRecord(
         run_dir=run.path,

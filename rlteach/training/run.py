@@ -87,7 +87,10 @@ def check_run_fields(cfg: Any) -> None:
     require(
         0.0 <= cfg.gamma <= 1.0, f"gamma must be in [0, 1], got {cfg.gamma}"
     )
-    require(cfg.lr > 0, f"lr must be > 0, got {cfg.lr}")
+    require(
+        math.isfinite(cfg.lr) and cfg.lr > 0,
+        f"lr must be a finite number > 0, got {cfg.lr}",
+    )
     require(
         cfg.batch_size >= 1, f"batch_size must be >= 1, got {cfg.batch_size}"
     )
