@@ -68,7 +68,8 @@ def cmd_train(argv: list[str]) -> int:
     if not argv or argv[0] in ("-h", "--help"):
         print(
             "usage: rlteach train {dqn,sac,ddpg,td3} [--preset NAME] "
-            "[--variant NAME] [--env ID] [--resume] [config flags]\n"
+            "[--variant NAME] [--env ID] [--resume | --overwrite] "
+            "[config flags]\n"
             "`rlteach train ALGO --help` lists the config flags."
         )
         return 0 if argv else 2
@@ -83,7 +84,8 @@ def cmd_train(argv: list[str]) -> int:
     variant, rest = _pop_option(rest, "--variant")
     env, rest = _pop_option(rest, "--env")
     resume = "--resume" in rest
-    rest = [a for a in rest if a != "--resume"]
+    overwrite = "--overwrite" in rest
+    rest = [a for a in rest if a not in ("--resume", "--overwrite")]
     kwargs = {}
     if preset is not None:
         kwargs["preset"] = preset
@@ -105,11 +107,12 @@ def cmd_train(argv: list[str]) -> int:
         prog=f"rlteach train {algo}",
         description=(
             f"Train {algo}. Defaults shown are those of the chosen preset "
-            "(and variant); --preset, --variant, --env and --resume are "
-            "also accepted."
+            "(and variant); --preset, --variant, --env, --resume (continue "
+            "the run in its folder) and --overwrite (replace it) are also "
+            "accepted."
         ),
     )
-    record = module.train(cfg, resume=resume)
+    record = module.train(cfg, resume=resume, overwrite=overwrite)
     print(
         f"run folder: {record.run_dir}\n"
         f"steps: {record.steps}  episodes: {record.episodes}  "

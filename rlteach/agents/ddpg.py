@@ -321,11 +321,15 @@ class DDPGAgent:
 
 
 def train(
-    cfg: DDPGConfig, resume: bool = False, stop_at: int | None = None
+    cfg: DDPGConfig,
+    resume: bool = False,
+    stop_at: int | None = None,
+    overwrite: bool = False,
 ) -> RunRecord:
     """Train DDPG or TD3 (``cfg.algo``) and write its run folder.
 
-    ``resume`` and ``stop_at`` work as in :func:`rlteach.agents.sac.train`.
+    ``resume``, ``stop_at`` and ``overwrite`` work as in
+    :func:`rlteach.agents.sac.train`.
     """
     cfg.validate()
     if cfg.threads:
@@ -340,7 +344,9 @@ def train(
         space.low,
         space.high,
     )
-    return train_loop(cfg, agent, env, eval_env, cfg.algo, resume, stop_at)
+    return train_loop(
+        cfg, agent, env, eval_env, cfg.algo, resume, stop_at, overwrite
+    )
 
 
 def load(path: str | Path, device: str = "cpu") -> DDPGAgent:

@@ -50,6 +50,7 @@ from rlteach.training.run import (
     CSVLogger,
     RunDir,
     RunRecord,
+    check_resume_config,
     check_run_fields,
     config_to_dict,
     episode_seed,
@@ -571,16 +572,23 @@ def make_replay(cfg: DQNConfig, obs_space, atari: bool):
 
 
 def train(
-    cfg: DQNConfig, resume: bool = False, stop_at: int | None = None
+    cfg: DQNConfig,
+    resume: bool = False,
+    stop_at: int | None = None,
+    overwrite: bool = False,
 ) -> RunRecord:
     """Train a DQN-family agent and write its run folder.
 
     With ``resume=True`` the run continues from ``checkpoints/last.pt`` of
     ``cfg``'s run folder; on CPU it then follows exactly the curve an
     uninterrupted run would (when ``save_replay`` is on; without the
-    replay it restarts from an empty buffer). ``stop_at`` ends this call
+    replay it refills the buffer, acting with the trained network, for
+    ``max(learning_starts, batch_size) + n_step`` steps before its next
+    gradient step). ``stop_at`` ends this call
     at the first episode end at or after that step, with a checkpoint, as
-    if the run had been interrupted there: resume it later.
+    if the run had been interrupted there: resume it later. A folder that
+    already holds a run is refused unless ``resume`` or ``overwrite``
+    (which empties it first).
     """
     cfg.validate()
     if cfg.threads:
@@ -601,29 +609,32 @@ def train(
     replay = make_replay(cfg, env.observation_space, atari)
 
     run = RunDir(cfg.default_run_dir())
-    step, episode = 0, 0
+    run.prepare(resume, overwrite)
+    step, episode, refill_until = 0, 0, 0
     eval_steps: list[int] = []
     eval_means: list[float] = []
     if resume:
         ckpt = load_checkpoint(run.last_checkpoint, expected_algo=ALGO)
-        if ckpt["config"] != config_to_dict(cfg):
-            raise RLTeachError(
-                f"{run.last_checkpoint} was written with a different "
-                "config; resume with the same settings or pick another "
-                "run_dir"
-            )
+        check_resume_config(
+            ckpt["config"],
+            config_to_dict(cfg),
+            run.last_checkpoint,
+            int(ckpt["step"]),
+        )
         agent.load_state_dict(ckpt["agent"], run.last_checkpoint)
-        if "replay" in ckpt:
-            replay.load_state_dict(ckpt["replay"])
         set_rng_state(ckpt["rng"])
         step, episode = int(ckpt["step"]), int(ckpt["episode"])
+        if "replay" in ckpt:
+            replay.load_state_dict(ckpt["replay"])
+        else:  # refill until a batch of n-step windows can be sampled
+            refill = max(cfg.learning_starts, cfg.batch_size) + cfg.n_step
+            refill_until = step + refill
         eval_steps, eval_means = (
             list(ckpt["eval_steps"]),
             list(ckpt["eval_means"]),
         )
         truncate_log(run.log_path, step)
-    else:
-        run.create(config_to_dict(cfg))
+    run.create(config_to_dict(cfg))
     log = CSVLogger(run.log_path, LOG_FIELDS, append=resume)
     tb = tensorboard_writer(run, cfg.tensorboard)
     guard = DivergenceGuard(cfg.lr)
@@ -678,7 +689,8 @@ def train(
         obs = next_obs
         step += 1
 
-        if step > cfg.learning_starts and step % cfg.train_freq == 0:
+        learning = step > max(cfg.learning_starts, refill_until)
+        if learning and step % cfg.train_freq == 0:
             if cfg.prioritized:
                 batch = replay.sample(cfg.batch_size, step)
             else:

@@ -67,6 +67,7 @@ from rlteach.training.run import (
     CSVLogger,
     RunDir,
     RunRecord,
+    check_resume_config,
     check_run_fields,
     config_to_dict,
     episode_seed,
@@ -611,7 +612,10 @@ def make_replay(cfg: Any, obs_dim: int, act_dim: int) -> UniformReplay:
 
 
 def train(
-    cfg: SACConfig, resume: bool = False, stop_at: int | None = None
+    cfg: SACConfig,
+    resume: bool = False,
+    stop_at: int | None = None,
+    overwrite: bool = False,
 ) -> RunRecord:
     """Train SAC and write its run folder.
 
@@ -619,7 +623,11 @@ def train(
     ``cfg``'s run folder; on CPU it then follows exactly the curve an
     uninterrupted run would (when ``save_replay`` is on). ``stop_at`` ends
     this call at the first episode end at or after that step, with a
-    checkpoint, as if the run had been interrupted there.
+    checkpoint, as if the run had been interrupted there. Without the
+    replay a resumed run refills it (acting with its policy) for
+    ``max(learning_starts, batch_size) + n_step`` steps before its next
+    update. A folder that already holds a run is refused unless
+    ``resume`` or ``overwrite`` (which empties it first).
     """
     cfg.validate()
     if cfg.threads:
@@ -634,7 +642,9 @@ def train(
         space.low,
         space.high,
     )
-    return train_loop(cfg, agent, env, eval_env, ALGO, resume, stop_at)
+    return train_loop(
+        cfg, agent, env, eval_env, ALGO, resume, stop_at, overwrite
+    )
 
 
 def train_loop(
@@ -645,6 +655,7 @@ def train_loop(
     algo: str,
     resume: bool = False,
     stop_at: int | None = None,
+    overwrite: bool = False,
 ) -> RunRecord:
     """The off-policy loop of SAC, DDPG and TD3.
 
@@ -667,27 +678,31 @@ def train_loop(
     """
     replay = make_replay(cfg, agent.obs_dim, agent.act_dim)
     run = RunDir(default_run_dir(algo, cfg))
+    run.prepare(resume, overwrite)
     step, episode = 0, 0
+    start_updates = max(cfg.learning_starts, cfg.batch_size - 1)
     eval_steps: list[int] = []
     eval_means: list[float] = []
     if resume:
         ckpt = load_checkpoint(run.last_checkpoint, expected_algo=algo)
-        if ckpt["config"] != config_to_dict(cfg):
-            raise RLTeachError(
-                f"{run.last_checkpoint} was written with a different "
-                "config; resume with the same settings or pick another "
-                "run_dir"
-            )
+        check_resume_config(
+            ckpt["config"],
+            config_to_dict(cfg),
+            run.last_checkpoint,
+            int(ckpt["step"]),
+        )
         agent.load_state_dict(ckpt["agent"], run.last_checkpoint)
-        if "replay" in ckpt:
-            replay.load_state_dict(ckpt["replay"])
         set_rng_state(ckpt["rng"])
         step, episode = int(ckpt["step"]), int(ckpt["episode"])
+        if "replay" in ckpt:
+            replay.load_state_dict(ckpt["replay"])
+        else:  # refill until a batch of n-step windows can be sampled
+            refill = max(cfg.learning_starts, cfg.batch_size) + cfg.n_step
+            start_updates = step + refill
         eval_steps = list(ckpt["eval_steps"])
         eval_means = list(ckpt["eval_means"])
         truncate_log(run.log_path, step)
-    else:
-        run.create(config_to_dict(cfg))
+    run.create(config_to_dict(cfg))
     log = CSVLogger(
         run.log_path, BASE_LOG_FIELDS + agent.metric_names, append=resume
     )
@@ -750,7 +765,6 @@ def train_loop(
     n_metrics = len(agent.metric_names)
     metric_sum = torch.zeros(n_metrics, device=agent.device)
     n_updates = 0
-    start_updates = max(cfg.learning_starts, cfg.batch_size - 1)
     next_ckpt = (step // cfg.checkpoint_every + 1) * cfg.checkpoint_every
     bar = progress_bar(
         cfg.total_steps, step, f"{algo} {cfg.env_id}", disable=not cfg.progress

@@ -18,28 +18,62 @@ import io
 import json
 import math
 import os
+import re
+import shutil
 import tempfile
 from pathlib import Path
 from typing import Any
 
 from rlteach.errors import RLTeachError, require
 
+# The temporary files of write_atomic: ``.<name>.<random>.tmp``. A run
+# killed during a write leaves one; the next start of the run removes it.
+TEMP_SUFFIX = ".tmp"
+_TEMP_NAME = re.compile(r"^\..+\.[A-Za-z0-9_]{8}(\.tmp)?$")
+
+
+def disk_error(path: Path | str, exc: OSError) -> RLTeachError:
+    """One message for a failed write: the path, the reason, what to do."""
+    reason = exc.strerror or type(exc).__name__
+    return RLTeachError(
+        f"cannot write {path}: {reason}. Free space on that disk or make "
+        "the folder writable (or pick another --run-dir); files already "
+        "there are left as they were"
+    )
+
 
 def write_atomic(path: Path, data: bytes) -> None:
     """Write ``data`` to ``path`` through a temporary file and a rename.
 
-    A crash never leaves a half-written file where a good one was.
+    A crash never leaves a half-written file where a good one was. The
+    file gets the mode the umask gives a new file (as ``open`` would),
+    not the temporary file's 0600. A failed write (full disk, read-only
+    folder) raises :class:`RLTeachError` naming ``path``; the old file
+    stays intact.
     """
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    tmp = None
     try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(
+            dir=path.parent, prefix=f".{path.name}.", suffix=TEMP_SUFFIX
+        )
         with os.fdopen(fd, "wb") as f:
             f.write(data)
+        os.chmod(tmp, 0o666 & ~current_umask())
         os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
+    except BaseException as exc:
+        if tmp is not None and os.path.exists(tmp):
             os.unlink(tmp)
+        if isinstance(exc, OSError):
+            raise disk_error(path, exc) from None
         raise
+
+
+def current_umask() -> int:
+    """The process's umask (read by setting it and putting it back)."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
 
 
 def config_to_dict(cfg: Any) -> dict:
@@ -58,7 +92,10 @@ class CSVLogger:
         self.path = Path(path)
         self.fields = list(fields)
         exists = self.path.exists() and self.path.stat().st_size > 0
-        self._file = open(self.path, "a" if append else "w", newline="")
+        try:
+            self._file = open(self.path, "a" if append else "w", newline="")
+        except OSError as exc:
+            raise disk_error(self.path, exc) from None
         self._writer = csv.DictWriter(self._file, fieldnames=self.fields)
         if not (append and exists):
             self._writer.writeheader()
@@ -72,8 +109,11 @@ class CSVLogger:
             if isinstance(value, float) and not math.isfinite(value):
                 value = str(value)
             clean[key] = value
-        self._writer.writerow(clean)
-        self._file.flush()
+        try:
+            self._writer.writerow(clean)
+            self._file.flush()
+        except OSError as exc:
+            raise disk_error(self.path, exc) from None
 
     def close(self) -> None:
         self._file.close()
@@ -126,6 +166,48 @@ def check_run_fields(cfg: Any) -> None:
     )
 
 
+# Fields that do not change what a run computes: where it is written, how
+# it reports, how fast it runs, what its checkpoints hold. A resume
+# ignores them; ``total_steps`` may also grow.
+RESUME_IGNORED = (
+    "run_dir",
+    "progress",
+    "tensorboard",
+    "threads",
+    "checkpoint_every",
+    "save_replay",
+)
+
+
+def check_resume_config(
+    saved: dict, current: dict, path: Path | str, step: int
+) -> None:
+    """Refuse to resume a checkpoint written with settings that change
+    the run, naming each differing field (``RESUME_IGNORED`` fields and a
+    raised ``total_steps`` are allowed)."""
+    names = sorted(
+        (set(saved) | set(current)) - set(RESUME_IGNORED) - {"total_steps"}
+    )
+    differ = [
+        f"{n} ({saved.get(n)!r} in the checkpoint, {current.get(n)!r} now)"
+        for n in names
+        if saved.get(n) != current.get(n)
+    ]
+    if differ:
+        raise RLTeachError(
+            f"{path} was written with a different config: "
+            + "; ".join(differ)
+            + ". Resume with the checkpoint's values, or start a new run "
+            "(another --run-dir, or --overwrite)"
+        )
+    total = current.get("total_steps", step)
+    require(
+        total >= step,
+        f"total_steps ({total}) is below the checkpoint's step ({step}); "
+        "a resume can only keep or raise total_steps",
+    )
+
+
 def read_log(path: Path) -> list[dict[str, str]]:
     """Rows of a run's ``log.csv`` as dicts of strings."""
     with open(path, newline="") as f:
@@ -133,13 +215,30 @@ def read_log(path: Path) -> list[dict[str, str]]:
 
 
 def truncate_log(path: Path, max_step: int) -> None:
-    """Drop rows logged after ``max_step`` (used when resuming a run)."""
+    """Drop rows logged after ``max_step`` (used when resuming a run).
+
+    A row whose step is not a number raises :class:`RLTeachError` naming
+    the file and the line.
+    """
     if not Path(path).exists():
         return
+    rows = []
     with open(path, newline="") as f:
         reader = csv.DictReader(f)
         fields = reader.fieldnames or []
-        rows = [r for r in reader if int(float(r["step"])) <= max_step]
+        for row in reader:
+            try:
+                step = float(row.get("step") or "")
+                if not math.isfinite(step):
+                    raise ValueError(step)
+            except ValueError:
+                raise RLTeachError(
+                    f"{path}, line {reader.line_num}: not a log row (its "
+                    f"step is {row.get('step')!r}); delete that line, or "
+                    "start the run afresh with --overwrite"
+                ) from None
+            if int(step) <= max_step:
+                rows.append(row)
     buf = io.StringIO()
     writer = csv.DictWriter(buf, fieldnames=fields)
     writer.writeheader()
@@ -169,8 +268,63 @@ class RunDir:
     def last_checkpoint(self) -> Path:
         return self.checkpoints / "last.pt"
 
+    def holds_run(self) -> bool:
+        """Whether the folder holds (part of) a run: a config, a log or a
+        checkpoint."""
+        return (
+            self.config_path.exists()
+            or self.log_path.exists()
+            or (self.checkpoints.is_dir() and any(self.checkpoints.iterdir()))
+        )
+
+    def prepare(self, resume: bool, overwrite: bool = False) -> None:
+        """Make the folder ready for a start: refuse to reuse a folder
+        that holds a run (unless ``resume`` or ``overwrite``), empty it
+        for ``overwrite``, and remove temporary files a killed write left
+        behind."""
+        require(
+            not (resume and overwrite),
+            "--resume and --overwrite exclude each other: resume continues "
+            "the run in the folder, overwrite replaces it",
+        )
+        if not resume and self.holds_run():
+            require(
+                overwrite,
+                f"{self.path} already holds a run; pass --resume to "
+                "continue it, --overwrite to replace it, or pick another "
+                "--run-dir",
+            )
+            self.clear()
+        self.remove_temp_files()
+
+    def clear(self) -> None:
+        """Remove the folder's contents (what an earlier run wrote)."""
+        try:
+            for entry in self.path.iterdir():
+                if entry.is_dir() and not entry.is_symlink():
+                    shutil.rmtree(entry)
+                else:
+                    entry.unlink()
+        except OSError as exc:
+            raise disk_error(self.path, exc) from None
+
+    def remove_temp_files(self) -> list[Path]:
+        """Delete the temporary files of interrupted atomic writes."""
+        removed = []
+        for folder in (self.path, self.checkpoints):
+            if not folder.is_dir():
+                continue
+            for entry in folder.iterdir():
+                if _TEMP_NAME.match(entry.name) and entry.is_file():
+                    entry.unlink(missing_ok=True)
+                    removed.append(entry)
+        return removed
+
     def create(self, config: dict) -> RunDir:
-        self.checkpoints.mkdir(parents=True, exist_ok=True)
+        try:
+            self.checkpoints.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise disk_error(self.checkpoints, exc) from None
         text = json.dumps(config, indent=2, sort_keys=True)
         write_atomic(self.config_path, text.encode())
         return self
