@@ -109,7 +109,10 @@ def cmd_train(argv: list[str]) -> int:
             f"Train {algo}. Defaults shown are those of the chosen preset "
             "(and variant); --preset, --variant, --env, --resume (continue "
             "the run in its folder) and --overwrite (replace it) are also "
-            "accepted."
+            "accepted. With these settings --run-dir defaults to "
+            f"{default.default_run_dir()} (it follows the "
+            + ("env, variant and " if algo == "dqn" else "env and ")
+            + "seed you pass)."
         ),
     )
     record = module.train(cfg, resume=resume, overwrite=overwrite)
@@ -131,13 +134,19 @@ def cmd_eval(argv: list[str]) -> int:
     )
     parser.add_argument("path", help="run folder or checkpoint file")
     parser.add_argument("--episodes", type=int, default=10)
-    parser.add_argument("--seed", type=int, default=12345)
+    parser.add_argument("--seed", type=int, default=12345, help="env seed")
     parser.add_argument(
         "--max-steps", type=int, default=None, help="cap on steps per episode"
     )
     args = parser.parse_args(argv)
     if args.episodes < 1:
         raise RLTeachError("--episodes must be >= 1")
+    if not 0 <= args.seed < 2**31:
+        raise RLTeachError(f"--seed must be in [0, 2**31), got {args.seed}")
+    if args.max_steps is not None and args.max_steps < 1:
+        raise RLTeachError(
+            f"--max-steps must be >= 1 (or left out), got {args.max_steps}"
+        )
     from rlteach.agents import load_agent
     from rlteach.envs.make import make_env
     from rlteach.training.evaluate import evaluate

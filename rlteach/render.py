@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import argparse
 import inspect
+import math
 import os
 import tempfile
 from collections.abc import Iterable, Iterator
@@ -359,8 +360,14 @@ def _resolve_policy(policy, env_id: str | None):
         policy = load_agent(path)
     if hasattr(policy, "act"):
         agent = policy
+        trained_on = getattr(getattr(agent, "cfg", None), "env_id", None)
+        require(
+            env_id is None or trained_on is None or env_id == trained_on,
+            f"the agent was trained on {trained_on}, not {env_id}: drop "
+            "--env to render it on its own env.",
+        )
         if env_id is None:
-            env_id = getattr(getattr(agent, "cfg", None), "env_id", None)
+            env_id = trained_on
         require(
             env_id is not None,
             "the agent's config has no env_id; pass env_id.",
@@ -664,6 +671,29 @@ def _as_frames(frames) -> tuple[Iterator[np.ndarray], float | None]:
     return iter(frames), None
 
 
+VIDEO_SUFFIXES = (".mp4", ".gif", ".webm", ".mkv", ".mov", ".avi")
+
+
+def _umask() -> int:
+    from rlteach.training.run import current_umask
+
+    return current_umask()
+
+
+def check_video_path(path: str | os.PathLike) -> None:
+    """Refuse an output path whose extension is not a video container."""
+    suffix = Path(path).suffix.lower()
+    require(
+        suffix != "",
+        f"video path {str(path)!r} has no extension; use e.g. video.mp4.",
+    )
+    require(
+        suffix in VIDEO_SUFFIXES,
+        f"--out {str(path)!r} is not a video file name; end it in one of "
+        f"{', '.join(VIDEO_SUFFIXES)} (e.g. video.mp4).",
+    )
+
+
 def write_video(
     frames: np.ndarray | Rollout | Iterable[np.ndarray],
     path: str | os.PathLike,
@@ -700,10 +730,7 @@ def write_video(
         fps is not None and float(fps) > 0,
         f"fps must be a positive number of frames per second; got {fps!r}.",
     )
-    require(
-        path.suffix != "",
-        f"video path {str(path)!r} has no extension; use e.g. video.mp4.",
-    )
+    check_video_path(path)
     find_ffmpeg()
     first = next(it, None)
     require(first is not None, "no frames to write: the rollout is empty.")
@@ -731,6 +758,7 @@ def write_video(
             writer.add_image(first)
             for frame in it:
                 writer.add_image(_even(np.asarray(frame)))
+        os.chmod(tmp, 0o666 & ~_umask())  # as a plain open() would
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -798,6 +826,16 @@ def main(argv: list[str] | None = None) -> int:
     """
     args = _parser().parse_args(argv)
     _check_counts(args.episodes, args.max_steps)
+    require(
+        args.fps is None or (math.isfinite(args.fps) and args.fps > 0),
+        f"--fps must be a positive number of frames per second, got "
+        f"{args.fps}.",
+    )
+    require(
+        0 <= args.seed < 2**31,
+        f"--seed must be in [0, 2**31), got {args.seed}",
+    )
+    check_video_path(args.out)
     find_ffmpeg()
     player = _Player(
         args.run,

@@ -22,7 +22,7 @@ def run_cli(*args, cwd=None):
     "args, message",
     [
         (["train", "dqn", "--env", "CartPole-v2"], "did you mean CartPole-v1"),
-        (["train", "dqn", "--n-step", "0"], "n_step must be >= 1"),
+        (["train", "dqn", "--n-step", "0"], "n_step must be in [1, 1000]"),
         (["train", "dqn", "--env", "Pendulum-v1"], "discrete action space"),
         (
             [

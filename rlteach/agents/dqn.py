@@ -52,6 +52,7 @@ from rlteach.training.run import (
     RunRecord,
     check_resume_config,
     check_run_fields,
+    check_width,
     config_to_dict,
     episode_seed,
     tensorboard_writer,
@@ -175,7 +176,9 @@ class DQNConfig:
     reaches this (None: always run ``total_steps``)."""
 
     run_dir: str | None = None
-    """Where the run folder goes (default: runs/dqn-<env>-s<seed>)."""
+    """Where the run folder goes (default:
+    runs/dqn-<env>-<variant>-s<seed>, e.g. runs/dqn-CartPole-v1-nature-s0
+    or runs/dqn-PongNoFrameskip-v4-double-dueling-n3-s0)."""
     checkpoint_every: int = 50_000
     """Save runs/.../checkpoints/last.pt at the first episode end after
     every multiple of this many steps, and at the end."""
@@ -196,6 +199,17 @@ class DQNConfig:
         """Refuse bad values with a message naming the field."""
         check_run_fields(self)
         require(
+            self.adam_eps > 0, f"adam_eps must be > 0, got {self.adam_eps}"
+        )
+        require(
+            self.max_grad_norm >= 0,
+            f"max_grad_norm must be >= 0 (0 turns clipping off), got "
+            f"{self.max_grad_norm}",
+        )
+        check_width("hidden", self.hidden)
+        for width in self.mlp_torso:
+            check_width("mlp_torso", width)
+        require(
             self.loss in ("huber", "mse"),
             f"loss must be 'huber' or 'mse', got {self.loss!r}",
         )
@@ -207,6 +221,7 @@ class DQNConfig:
             require(
                 self.n_atoms >= 2, f"n_atoms must be >= 2, got {self.n_atoms}"
             )
+            check_width("n_atoms", self.n_atoms)
         for name in ("eps_start", "eps_final"):
             value = getattr(self, name)
             require(

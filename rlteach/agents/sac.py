@@ -64,6 +64,7 @@ from rlteach.training.divergence import DivergenceGuard
 from rlteach.training.evaluate import evaluate
 from rlteach.training.progress import postfix, progress_bar
 from rlteach.training.run import (
+    MAX_WIDTH,
     CSVLogger,
     RunDir,
     RunRecord,
@@ -180,8 +181,10 @@ class OffPolicyConfig:
         check_run_fields(self)
         require(self.gradient_steps >= 1, "gradient_steps must be >= 1")
         require(
-            len(self.hidden) >= 1 and all(h >= 1 for h in self.hidden),
-            f"hidden must be a non-empty tuple of positive widths, got "
+            len(self.hidden) >= 1
+            and all(1 <= h <= MAX_WIDTH for h in self.hidden),
+            f"hidden must be a non-empty tuple of widths in [1, {MAX_WIDTH}], "
+            "got "
             f"{self.hidden}",
         )
         require(

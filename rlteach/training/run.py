@@ -119,10 +119,53 @@ class CSVLogger:
         self._file.close()
 
 
+SEED_LIMIT = 2**31  # episode_seed and gymnasium take seeds below this
+MAX_BUFFER = 100_000_000  # transitions; the seed's largest is 3,000,000
+MAX_WIDTH = 65_536  # units of one hidden layer, atoms of a support
+
+
+def check_width(name: str, value: int) -> None:
+    """A layer width or atom count in [1, MAX_WIDTH], naming the field."""
+    require(
+        1 <= value <= MAX_WIDTH,
+        f"{name} must be in [1, {MAX_WIDTH}], got {value}",
+    )
+
+
 def check_run_fields(cfg: Any) -> None:
     """Refuse bad values of the fields every agent's config has (DQN, SAC,
     DDPG, TD3), naming the field: the budget, the optimiser, the replay,
-    the target networks, the seed's options, evaluation and checkpoints."""
+    the target networks, the seed's options, evaluation and checkpoints.
+    Every float field of the config must be finite."""
+    for field in dataclasses.fields(cfg):
+        value = getattr(cfg, field.name)
+        require(
+            not isinstance(value, float) or math.isfinite(value),
+            f"{field.name} must be a finite number, got {value}",
+        )
+    require(
+        isinstance(cfg.seed, int) and 0 <= cfg.seed < SEED_LIMIT,
+        f"seed must be an integer in [0, 2**31), got {cfg.seed}",
+    )
+    require(
+        cfg.threads is None or 1 <= cfg.threads <= 1024,
+        f"threads must be >= 1 (or None for torch's default), got "
+        f"{cfg.threads}",
+    )
+    require(
+        cfg.max_episode_steps is None or cfg.max_episode_steps >= 1,
+        f"max_episode_steps must be >= 1 (or None for the env's limit), "
+        f"got {cfg.max_episode_steps}",
+    )
+    require(
+        cfg.eval_max_steps is None or cfg.eval_max_steps >= 1,
+        f"eval_max_steps must be >= 1 (or None to play episodes out), got "
+        f"{cfg.eval_max_steps}",
+    )
+    require(
+        cfg.buffer_size <= MAX_BUFFER,
+        f"buffer_size must be at most {MAX_BUFFER:,}, got {cfg.buffer_size}",
+    )
     require(cfg.total_steps >= 1, "total_steps must be >= 1")
     require(
         0.0 <= cfg.gamma <= 1.0, f"gamma must be in [0, 1], got {cfg.gamma}"
@@ -156,7 +199,10 @@ def check_run_fields(cfg: Any) -> None:
         cfg.target_update_every >= 1,
         f"target_update_every must be >= 1, got {cfg.target_update_every}",
     )
-    require(cfg.n_step >= 1, f"n_step must be >= 1, got {cfg.n_step}")
+    require(
+        1 <= cfg.n_step <= 1000,
+        f"n_step must be in [1, 1000], got {cfg.n_step}",
+    )
     require(cfg.sigma0 >= 0, f"sigma0 must be >= 0, got {cfg.sigma0}")
     require(cfg.eval_episodes >= 0, "eval_episodes must be >= 0")
     require(cfg.checkpoint_every >= 1, "checkpoint_every must be >= 1")
