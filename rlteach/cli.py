@@ -3,7 +3,9 @@ bench | results``.
 
 Each subcommand is a thin layer over the library. A user error (an
 :class:`~rlteach.errors.RLTeachError`) prints one line, ``error: ...``,
-without a traceback, and exits with status 2.
+without a traceback, and exits with status 2; a diverging run (a
+:class:`~rlteach.training.divergence.DivergenceError`) says why and exits
+with status 3.
 """
 
 from __future__ import annotations
@@ -71,7 +73,8 @@ def cmd_train(argv: list[str]) -> int:
     if not argv or argv[0] in ("-h", "--help"):
         print(
             "usage: rlteach train {dqn,sac,ddpg,td3} [--preset NAME] "
-            "[--variant NAME] [--env ID] [--seeds 0,1,2 | 0-7] [--resume] "
+            "[--variant NAME] [--env ID] [--seeds 0,1,2 | 0-7] "
+            "[--resume | --overwrite] "
             "[config flags]\n"
             "`rlteach train ALGO --help` lists the config flags."
         )
@@ -93,7 +96,8 @@ def cmd_train(argv: list[str]) -> int:
 
         seeds = parse_seeds(seeds_text)
     resume = "--resume" in rest
-    rest = [a for a in rest if a != "--resume"]
+    overwrite = "--overwrite" in rest
+    rest = [a for a in rest if a not in ("--resume", "--overwrite")]
     kwargs = {}
     if preset is not None:
         kwargs["preset"] = preset
@@ -115,15 +119,22 @@ def cmd_train(argv: list[str]) -> int:
         prog=f"rlteach train {algo}",
         description=(
             f"Train {algo}. Defaults shown are those of the chosen preset "
-            "(and variant); --preset, --variant, --env, --resume and "
-            "--seeds (K seeds in one process, e.g. 0,1,2 or 0-7) are also "
-            "accepted."
+            "(and variant); --preset, --variant, --env, --resume (continue "
+            "the run in its folder), --overwrite (replace it) and --seeds "
+            "(K seeds in one process, e.g. 0,1,2 or 0-7) are also "
+            "accepted. With these settings --run-dir defaults to "
+            f"{default.default_run_dir()} (it follows the "
+            + ("env, variant and " if algo == "dqn" else "env and ")
+            + "seed you pass)."
         ),
     )
     if seeds is not None:
-        print(module.train(cfg, resume=resume, seeds=seeds).message())
-        return 0
-    record = module.train(cfg, resume=resume)
+        runs = module.train(
+            cfg, resume=resume, overwrite=overwrite, seeds=seeds
+        )
+        print(runs.message())
+        return 3 if runs.diverged else 0
+    record = module.train(cfg, resume=resume, overwrite=overwrite)
     print(
         f"run folder: {record.run_dir}\n"
         f"steps: {record.steps}  episodes: {record.episodes}  "
@@ -142,13 +153,19 @@ def cmd_eval(argv: list[str]) -> int:
     )
     parser.add_argument("path", help="run folder or checkpoint file")
     parser.add_argument("--episodes", type=int, default=10)
-    parser.add_argument("--seed", type=int, default=12345)
+    parser.add_argument("--seed", type=int, default=12345, help="env seed")
     parser.add_argument(
         "--max-steps", type=int, default=None, help="cap on steps per episode"
     )
     args = parser.parse_args(argv)
     if args.episodes < 1:
         raise RLTeachError("--episodes must be >= 1")
+    if not 0 <= args.seed < 2**31:
+        raise RLTeachError(f"--seed must be in [0, 2**31), got {args.seed}")
+    if args.max_steps is not None and args.max_steps < 1:
+        raise RLTeachError(
+            f"--max-steps must be >= 1 (or left out), got {args.max_steps}"
+        )
     from rlteach.agents import load_agent
     from rlteach.envs.make import make_env
     from rlteach.training.evaluate import evaluate
@@ -242,8 +259,13 @@ def main(argv: list[str] | None = None) -> int:
             f"error: unknown command {command!r}\n\n{USAGE}", file=sys.stderr
         )
         return 2
+    from rlteach.training.divergence import DivergenceError
+
     try:
         return COMMANDS[command](rest)
+    except DivergenceError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 3
     except RLTeachError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

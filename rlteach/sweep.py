@@ -583,6 +583,9 @@ def train_group(
     for group in groups:
         begun = [_begin(s, folders[s.name]) for s in group]
         resume = begun[0][1]
+        # no checkpoint to resume from: whatever a killed attempt logged
+        # before its first checkpoint is replaced
+        overwrite = not resume
         stop = _reporter(group, work, progress)
         t0 = time.perf_counter()
         try:
@@ -591,11 +594,18 @@ def train_group(
                     group[0].config(), run_dir=f"results/{group[0].entry}"
                 )
                 out = module.train(
-                    cfg, seeds=[s.seed for s in group], resume=resume
+                    cfg,
+                    seeds=[s.seed for s in group],
+                    resume=resume,
+                    overwrite=overwrite,
                 )
                 records = list(getattr(out, "records", out))
             else:
-                records = [module.train(group[0].config(), resume=resume)]
+                records = [
+                    module.train(
+                        group[0].config(), resume=resume, overwrite=overwrite
+                    )
+                ]
         finally:
             stop.set()
         wall = time.perf_counter() - t0

@@ -246,6 +246,7 @@ def train_dqn_seeds(
     seeds: Sequence[int],
     resume: bool = False,
     stop_at: int | None = None,
+    overwrite: bool = False,
 ) -> SeedRuns:
     """:func:`rlteach.agents.dqn.train` for K seeds in one process.
 
@@ -300,6 +301,9 @@ def train_dqn_seeds(
             "two seeds would share a run folder; give run_dir without "
             "a seed in it",
         )
+        # the folder rules of a single-seed run, for every seed's folder
+        for lane in lanes:
+            lane.run.prepare(resume, overwrite)
         step, pending = 0, {}
         if resume:
             step, pending = _resume(lanes, streams)

@@ -490,6 +490,7 @@ def train_seeds(
     log_fields: list[str],
     resume: bool = False,
     stop_at: int | None = None,
+    overwrite: bool = False,
 ) -> SeedRuns:
     """The off-policy loop of SAC, DDPG and TD3 for K seeds at once.
 
@@ -536,6 +537,9 @@ def train_seeds(
             "two seeds would share a run folder; give run_dir without "
             "a seed in it",
         )
+        # the folder rules of a single-seed run, for every seed's folder
+        for lane in lanes:
+            lane.run.prepare(resume, overwrite)
         step, pending = 0, {}
         if resume:
             step, pending = _resume(lanes, streams)
@@ -798,6 +802,7 @@ def train_sac_seeds(
     seeds: Sequence[int],
     resume: bool = False,
     stop_at: int | None = None,
+    overwrite: bool = False,
 ) -> SeedRuns:
     """SAC for ``seeds`` in one process (``sac.train(cfg, seeds=...)``)."""
     from rlteach.agents import sac
@@ -814,7 +819,7 @@ def train_sac_seeds(
 
     return train_seeds(
         cfg, seeds, build, sac.make_replay, BatchedSAC,
-        lambda c: sac.ALGO, sac.BASE_LOG_FIELDS, resume, stop_at,
+        lambda c: sac.ALGO, sac.BASE_LOG_FIELDS, resume, stop_at, overwrite,
     )  # fmt: skip
 
 
@@ -823,6 +828,7 @@ def train_ddpg_seeds(
     seeds: Sequence[int],
     resume: bool = False,
     stop_at: int | None = None,
+    overwrite: bool = False,
 ) -> SeedRuns:
     """DDPG or TD3 for ``seeds`` in one process
     (``ddpg.train(cfg, seeds=...)``)."""
@@ -840,5 +846,5 @@ def train_ddpg_seeds(
 
     return train_seeds(
         cfg, seeds, build, sac.make_replay, BatchedDDPG,
-        lambda c: c.algo, sac.BASE_LOG_FIELDS, resume, stop_at,
+        lambda c: c.algo, sac.BASE_LOG_FIELDS, resume, stop_at, overwrite,
     )  # fmt: skip

@@ -325,17 +325,18 @@ def train(
     cfg: DDPGConfig,
     resume: bool = False,
     stop_at: int | None = None,
+    overwrite: bool = False,
     seeds: list[int] | None = None,
 ) -> RunRecord:
     """Train DDPG or TD3 (``cfg.algo``) and write its run folder.
 
-    ``resume``, ``stop_at`` and ``seeds`` work as in
+    ``resume``, ``stop_at``, ``overwrite`` and ``seeds`` work as in
     :func:`rlteach.agents.sac.train`.
     """
     if seeds is not None:
         from rlteach.agents.batched_offpolicy import train_ddpg_seeds
 
-        return train_ddpg_seeds(cfg, seeds, resume, stop_at)
+        return train_ddpg_seeds(cfg, seeds, resume, stop_at, overwrite)
     cfg.validate()
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
@@ -349,7 +350,9 @@ def train(
         space.low,
         space.high,
     )
-    return train_loop(cfg, agent, env, eval_env, cfg.algo, resume, stop_at)
+    return train_loop(
+        cfg, agent, env, eval_env, cfg.algo, resume, stop_at, overwrite
+    )
 
 
 def load(path: str | Path, device: str = "cpu") -> DDPGAgent:

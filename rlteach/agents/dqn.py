@@ -49,13 +49,16 @@ from rlteach.training.device import (
     check_device_name,
     resolve_device,
 )
+from rlteach.training.divergence import DivergenceGuard
 from rlteach.training.evaluate import evaluate_episodes
 from rlteach.training.progress import postfix, progress_bar
 from rlteach.training.run import (
     CSVLogger,
     RunDir,
     RunRecord,
+    check_resume_config,
     check_run_fields,
+    check_width,
     config_to_dict,
     episode_seed,
     tensorboard_writer,
@@ -195,7 +198,9 @@ class DQNConfig:
     present). The replay stays in host memory; batches are sent with
     pinned, non-blocking copies."""
     run_dir: str | None = None
-    """Where the run folder goes (default: runs/dqn-<env>-s<seed>)."""
+    """Where the run folder goes (default:
+    runs/dqn-<env>-<variant>-s<seed>, e.g. runs/dqn-CartPole-v1-nature-s0
+    or runs/dqn-PongNoFrameskip-v4-double-dueling-n3-s0)."""
     checkpoint_every: int = 50_000
     """Save runs/.../checkpoints/last.pt at the first episode end after
     every multiple of this many steps, and at the end."""
@@ -217,6 +222,17 @@ class DQNConfig:
         """Refuse bad values with a message naming the field."""
         check_run_fields(self)
         require(
+            self.adam_eps > 0, f"adam_eps must be > 0, got {self.adam_eps}"
+        )
+        require(
+            self.max_grad_norm >= 0,
+            f"max_grad_norm must be >= 0 (0 turns clipping off), got "
+            f"{self.max_grad_norm}",
+        )
+        check_width("hidden", self.hidden)
+        for width in self.mlp_torso:
+            check_width("mlp_torso", width)
+        require(
             self.loss in ("huber", "mse"),
             f"loss must be 'huber' or 'mse', got {self.loss!r}",
         )
@@ -228,6 +244,7 @@ class DQNConfig:
             require(
                 self.n_atoms >= 2, f"n_atoms must be >= 2, got {self.n_atoms}"
             )
+            check_width("n_atoms", self.n_atoms)
         for name in ("eps_start", "eps_final"):
             value = getattr(self, name)
             require(
@@ -621,6 +638,7 @@ def train(
     cfg: DQNConfig,
     resume: bool = False,
     stop_at: int | None = None,
+    overwrite: bool = False,
     seeds: list[int] | None = None,
 ) -> RunRecord:
     """Train a DQN-family agent and write its run folder.
@@ -628,9 +646,13 @@ def train(
     With ``resume=True`` the run continues from ``checkpoints/last.pt`` of
     ``cfg``'s run folder; on CPU it then follows exactly the curve an
     uninterrupted run would (when ``save_replay`` is on; without the
-    replay it restarts from an empty buffer). ``stop_at`` ends this call
+    replay it refills the buffer, acting with the trained network, for
+    ``max(learning_starts, batch_size) + n_step`` steps before its next
+    gradient step). ``stop_at`` ends this call
     at the first episode end at or after that step, with a checkpoint, as
-    if the run had been interrupted there: resume it later.
+    if the run had been interrupted there: resume it later. A folder that
+    already holds a run is refused unless ``resume`` or ``overwrite``
+    (which empties it first).
 
     With ``seeds``, K learners train in this process as one batched
     computation, one run folder each
@@ -639,7 +661,7 @@ def train(
     if seeds is not None:
         from rlteach.agents.batched_dqn import train_dqn_seeds
 
-        return train_dqn_seeds(cfg, seeds, resume, stop_at)
+        return train_dqn_seeds(cfg, seeds, resume, stop_at, overwrite)
     cfg.validate()
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
@@ -662,34 +684,38 @@ def train(
     replay = make_replay(cfg, env.observation_space, atari)
 
     run = RunDir(cfg.default_run_dir())
-    step, episode = 0, 0
+    run.prepare(resume, overwrite)
+    step, episode, refill_until = 0, 0, 0
     eval_steps: list[int] = []
     eval_means: list[float] = []
     if resume:
         ckpt = load_checkpoint(run.last_checkpoint, expected_algo=ALGO)
-        if ckpt["config"] != config_to_dict(cfg):
-            raise RLTeachError(
-                f"{run.last_checkpoint} was written with a different "
-                "config; resume with the same settings or pick another "
-                "run_dir"
-            )
+        check_resume_config(
+            ckpt["config"],
+            config_to_dict(cfg),
+            run.last_checkpoint,
+            int(ckpt["step"]),
+        )
         agent.load_state_dict(ckpt["agent"], run.last_checkpoint)
-        if "replay" in ckpt:
-            replay.load_state_dict(ckpt["replay"])
         set_rng_state(ckpt["rng"])
         step, episode = int(ckpt["step"]), int(ckpt["episode"])
+        if "replay" in ckpt:
+            replay.load_state_dict(ckpt["replay"])
+        else:  # refill until a batch of n-step windows can be sampled
+            refill = max(cfg.learning_starts, cfg.batch_size) + cfg.n_step
+            refill_until = step + refill
         eval_steps, eval_means = (
             list(ckpt["eval_steps"]),
             list(ckpt["eval_means"]),
         )
         truncate_log(run.log_path, step)
-    else:
-        run.create(config_to_dict(cfg))
+    run.create(config_to_dict(cfg))
     log = CSVLogger(run.log_path, LOG_FIELDS, append=resume)
     tb = tensorboard_writer(run, cfg.tensorboard)
+    guard = DivergenceGuard(cfg.lr)
 
-    def save(final: bool = False) -> None:
-        payload = {
+    def state() -> dict:
+        return {
             "algo": ALGO,
             "config": config_to_dict(cfg),
             "env_id": cfg.env_id,
@@ -702,6 +728,11 @@ def train(
             "eval_steps": eval_steps,
             "eval_means": eval_means,
         }
+
+    def save(final: bool = False) -> None:
+        payload = state()
+        if guard.failed or not guard.snapshot(step, payload):
+            return  # never a checkpoint of a diverged run
         if cfg.save_replay:
             payload["replay"] = replay.state_dict()
         save_checkpoint(run.last_checkpoint, payload)
@@ -733,14 +764,18 @@ def train(
         obs = next_obs
         step += 1
 
-        if step > cfg.learning_starts and step % cfg.train_freq == 0:
+        learning = step > max(cfg.learning_starts, refill_until)
+        if learning and step % cfg.train_freq == 0:
             if cfg.prioritized:
                 batch = replay.sample(cfg.batch_size, step)
             else:
                 batch = replay.sample(cfg.batch_size)
             loss, priority, q_mean = agent.update(batch)
             if cfg.prioritized:
-                replay.update_priorities(batch.indices, priority.cpu().numpy())
+                priority = priority.cpu().numpy()
+                if not guard.check_array(step, priority, "TD error"):
+                    break
+                replay.update_priorities(batch.indices, priority)
             metrics.add(loss, q_mean)
         if cfg.target_update == "hard" and step % cfg.target_update_every == 0:
             agent.target_pair.hard_update()
@@ -762,6 +797,8 @@ def train(
             row.update(metrics.pop())
             if cfg.prioritized:
                 row["beta"] = replay.beta(step)
+            if not guard.check_row(step, row):
+                break
             log.log(**row)
             if tb is not None:
                 tb.add_scalar("train/episode_return", ep_return, step)
@@ -799,6 +836,8 @@ def train(
             row.update(metrics.pop())  # Atari episodes can outlast eval_every
             if cfg.prioritized:
                 row["beta"] = replay.beta(step)
+            if not guard.check_row(step, row):
+                break
             log.log(**row)
             if tb is not None:
                 tb.add_scalar("eval/mean_return", mean, step)
@@ -810,17 +849,25 @@ def train(
             next_ckpt = (
                 step // cfg.checkpoint_every + 1
             ) * cfg.checkpoint_every
+        elif episode_ended and guard.due(step):
+            guard.snapshot(step, state())  # the state a resume starts from
         bar.update(1)
+        if guard.failed:
+            break
         if solved or (stopping and episode_ended):
             break
     bar.close()
-    if step >= cfg.total_steps or solved:
+    if not guard.failed and (step >= cfg.total_steps or solved):
         save(final=True)
     log.close()
     if tb is not None:
         tb.close()
     env.close()
     eval_env.close()
+    guard.stop(
+        lambda kept: save_checkpoint(run.last_checkpoint, kept),
+        run.last_checkpoint,
+    )
     elapsed = time.perf_counter() - t0
     return RunRecord(
         run_dir=run.path,

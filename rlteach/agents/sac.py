@@ -61,12 +61,15 @@ from rlteach.training.checkpoint import (
     set_rng_state,
 )
 from rlteach.training.device import resolve_device
+from rlteach.training.divergence import DivergenceGuard
 from rlteach.training.evaluate import evaluate_episodes
 from rlteach.training.progress import postfix, progress_bar
 from rlteach.training.run import (
+    MAX_WIDTH,
     CSVLogger,
     RunDir,
     RunRecord,
+    check_resume_config,
     check_run_fields,
     config_to_dict,
     episode_seed,
@@ -183,8 +186,10 @@ class OffPolicyConfig:
         check_run_fields(self)
         require(self.gradient_steps >= 1, "gradient_steps must be >= 1")
         require(
-            len(self.hidden) >= 1 and all(h >= 1 for h in self.hidden),
-            f"hidden must be a non-empty tuple of positive widths, got "
+            len(self.hidden) >= 1
+            and all(1 <= h <= MAX_WIDTH for h in self.hidden),
+            f"hidden must be a non-empty tuple of widths in [1, {MAX_WIDTH}], "
+            "got "
             f"{self.hidden}",
         )
         require(
@@ -608,6 +613,7 @@ def train(
     cfg: SACConfig,
     resume: bool = False,
     stop_at: int | None = None,
+    overwrite: bool = False,
     seeds: list[int] | None = None,
 ) -> RunRecord:
     """Train SAC and write its run folder.
@@ -616,7 +622,11 @@ def train(
     ``cfg``'s run folder; on CPU it then follows exactly the curve an
     uninterrupted run would (when ``save_replay`` is on). ``stop_at`` ends
     this call at the first episode end at or after that step, with a
-    checkpoint, as if the run had been interrupted there.
+    checkpoint, as if the run had been interrupted there. Without the
+    replay a resumed run refills it (acting with its policy) for
+    ``max(learning_starts, batch_size) + n_step`` steps before its next
+    update. A folder that already holds a run is refused unless
+    ``resume`` or ``overwrite`` (which empties it first).
 
     With ``seeds`` (a list of seeds), K learners train in this process
     as one batched computation and write one run folder each
@@ -626,7 +636,7 @@ def train(
     if seeds is not None:
         from rlteach.agents.batched_offpolicy import train_sac_seeds
 
-        return train_sac_seeds(cfg, seeds, resume, stop_at)
+        return train_sac_seeds(cfg, seeds, resume, stop_at, overwrite)
     cfg.validate()
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
@@ -640,7 +650,9 @@ def train(
         space.low,
         space.high,
     )
-    return train_loop(cfg, agent, env, eval_env, ALGO, resume, stop_at)
+    return train_loop(
+        cfg, agent, env, eval_env, ALGO, resume, stop_at, overwrite
+    )
 
 
 def train_loop(
@@ -651,6 +663,7 @@ def train_loop(
     algo: str,
     resume: bool = False,
     stop_at: int | None = None,
+    overwrite: bool = False,
 ) -> RunRecord:
     """The off-policy loop of SAC, DDPG and TD3.
 
@@ -674,34 +687,39 @@ def train_loop(
     replay = make_replay(cfg, agent.obs_dim, agent.act_dim)
     streams = seed_streams(cfg.seed)
     run = RunDir(default_run_dir(algo, cfg))
+    run.prepare(resume, overwrite)
     step, episode = 0, 0
+    start_updates = max(cfg.learning_starts, cfg.batch_size - 1)
     eval_steps: list[int] = []
     eval_means: list[float] = []
     if resume:
         ckpt = load_checkpoint(run.last_checkpoint, expected_algo=algo)
-        if ckpt["config"] != config_to_dict(cfg):
-            raise RLTeachError(
-                f"{run.last_checkpoint} was written with a different "
-                "config; resume with the same settings or pick another "
-                "run_dir"
-            )
+        check_resume_config(
+            ckpt["config"],
+            config_to_dict(cfg),
+            run.last_checkpoint,
+            int(ckpt["step"]),
+        )
         agent.load_state_dict(ckpt["agent"], run.last_checkpoint)
-        if "replay" in ckpt:
-            replay.load_state_dict(ckpt["replay"])
         set_rng_state(ckpt["rng"])
         step, episode = int(ckpt["step"]), int(ckpt["episode"])
+        if "replay" in ckpt:
+            replay.load_state_dict(ckpt["replay"])
+        else:  # refill until a batch of n-step windows can be sampled
+            refill = max(cfg.learning_starts, cfg.batch_size) + cfg.n_step
+            start_updates = step + refill
         eval_steps = list(ckpt["eval_steps"])
         eval_means = list(ckpt["eval_means"])
         truncate_log(run.log_path, step)
-    else:
-        run.create(config_to_dict(cfg))
+    run.create(config_to_dict(cfg))
     log = CSVLogger(
         run.log_path, BASE_LOG_FIELDS + agent.metric_names, append=resume
     )
     tb = tensorboard_writer(run, cfg.tensorboard)
+    guard = DivergenceGuard(cfg.lr)
 
-    def save(final: bool = False) -> None:
-        payload = {
+    def state() -> dict:
+        return {
             "algo": algo,
             "config": config_to_dict(cfg),
             "env_id": cfg.env_id,
@@ -716,6 +734,11 @@ def train_loop(
             "eval_steps": eval_steps,
             "eval_means": eval_means,
         }
+
+    def save(final: bool = False) -> None:
+        payload = state()
+        if guard.failed or not guard.snapshot(step, payload):
+            return  # never a checkpoint of a diverged run
         if cfg.save_replay:
             payload["replay"] = replay.state_dict()
         save_checkpoint(run.last_checkpoint, payload)
@@ -737,6 +760,8 @@ def train_loop(
         )
         mean = result.mean
         eval_seconds += time.perf_counter() - t
+        if not guard.check_row(step, {"eval_mean": mean}):
+            return mean
         eval_steps.append(step)
         eval_means.append(mean)
         log.log(
@@ -756,7 +781,6 @@ def train_loop(
     n_metrics = len(agent.metric_names)
     metric_sum = torch.zeros(n_metrics, device=agent.device)
     n_updates = 0
-    start_updates = max(cfg.learning_starts, cfg.batch_size - 1)
     next_ckpt = (step // cfg.checkpoint_every + 1) * cfg.checkpoint_every
     bar = progress_bar(
         cfg.total_steps, step, f"{algo} {cfg.env_id}", disable=not cfg.progress
@@ -768,6 +792,8 @@ def train_loop(
             action = agent.random_action()
         else:
             action = agent.policy_action(obs, explore=True)
+            if not guard.check_array(step, action, "action"):
+                break  # a nan action never reaches the env
         next_obs, reward, terminated, truncated, _ = env.step(
             agent.to_env(action)
         )
@@ -800,6 +826,8 @@ def train_loop(
             if n_updates:
                 means = (metric_sum / n_updates).tolist()  # the only sync
                 row.update(zip(agent.metric_names, means, strict=True))
+            if not guard.check_row(step, row):
+                break
             log.log(**row)
             if tb is not None:
                 tb.add_scalar("train/episode_return", ep_return, step)
@@ -825,19 +853,27 @@ def train_loop(
             next_ckpt = (
                 step // cfg.checkpoint_every + 1
             ) * cfg.checkpoint_every
+        elif episode_ended and guard.due(step):
+            guard.snapshot(step, state())  # the state a resume starts from
         bar.update(1)
+        if guard.failed:
+            break
         if solved or (stopping and episode_ended):
             break
-    if step >= cfg.total_steps or solved:
+    if not guard.failed and (step >= cfg.total_steps or solved):
         if cfg.eval_episodes and (not eval_steps or eval_steps[-1] != step):
             run_eval()
-        save(final=True)
+        save(final=True)  # skipped if that evaluation was not finite
     bar.close()
     log.close()
     if tb is not None:
         tb.close()
     env.close()
     eval_env.close()
+    guard.stop(
+        lambda kept: save_checkpoint(run.last_checkpoint, kept),
+        run.last_checkpoint,
+    )
     elapsed = time.perf_counter() - t0 - eval_seconds
     return RunRecord(
         run_dir=run.path,

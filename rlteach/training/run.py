@@ -18,28 +18,62 @@ import io
 import json
 import math
 import os
+import re
+import shutil
 import tempfile
 from pathlib import Path
 from typing import Any
 
 from rlteach.errors import RLTeachError, require
 
+# The temporary files of write_atomic: ``.<name>.<random>.tmp``. A run
+# killed during a write leaves one; the next start of the run removes it.
+TEMP_SUFFIX = ".tmp"
+_TEMP_NAME = re.compile(r"^\..+\.[A-Za-z0-9_]{8}(\.tmp)?$")
+
+
+def disk_error(path: Path | str, exc: OSError) -> RLTeachError:
+    """One message for a failed write: the path, the reason, what to do."""
+    reason = exc.strerror or type(exc).__name__
+    return RLTeachError(
+        f"cannot write {path}: {reason}. Free space on that disk or make "
+        "the folder writable (or pick another --run-dir); files already "
+        "there are left as they were"
+    )
+
 
 def write_atomic(path: Path, data: bytes) -> None:
     """Write ``data`` to ``path`` through a temporary file and a rename.
 
-    A crash never leaves a half-written file where a good one was.
+    A crash never leaves a half-written file where a good one was. The
+    file gets the mode the umask gives a new file (as ``open`` would),
+    not the temporary file's 0600. A failed write (full disk, read-only
+    folder) raises :class:`RLTeachError` naming ``path``; the old file
+    stays intact.
     """
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    tmp = None
     try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(
+            dir=path.parent, prefix=f".{path.name}.", suffix=TEMP_SUFFIX
+        )
         with os.fdopen(fd, "wb") as f:
             f.write(data)
+        os.chmod(tmp, 0o666 & ~current_umask())
         os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
+    except BaseException as exc:
+        if tmp is not None and os.path.exists(tmp):
             os.unlink(tmp)
+        if isinstance(exc, OSError):
+            raise disk_error(path, exc) from None
         raise
+
+
+def current_umask() -> int:
+    """The process's umask (read by setting it and putting it back)."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
 
 
 def config_to_dict(cfg: Any) -> dict:
@@ -58,7 +92,10 @@ class CSVLogger:
         self.path = Path(path)
         self.fields = list(fields)
         exists = self.path.exists() and self.path.stat().st_size > 0
-        self._file = open(self.path, "a" if append else "w", newline="")
+        try:
+            self._file = open(self.path, "a" if append else "w", newline="")
+        except OSError as exc:
+            raise disk_error(self.path, exc) from None
         self._writer = csv.DictWriter(self._file, fieldnames=self.fields)
         if not (append and exists):
             self._writer.writeheader()
@@ -72,22 +109,71 @@ class CSVLogger:
             if isinstance(value, float) and not math.isfinite(value):
                 value = str(value)
             clean[key] = value
-        self._writer.writerow(clean)
-        self._file.flush()
+        try:
+            self._writer.writerow(clean)
+            self._file.flush()
+        except OSError as exc:
+            raise disk_error(self.path, exc) from None
 
     def close(self) -> None:
         self._file.close()
 
 
+SEED_LIMIT = 2**31  # episode_seed and gymnasium take seeds below this
+MAX_BUFFER = 100_000_000  # transitions; the seed's largest is 3,000,000
+MAX_WIDTH = 65_536  # units of one hidden layer, atoms of a support
+
+
+def check_width(name: str, value: int) -> None:
+    """A layer width or atom count in [1, MAX_WIDTH], naming the field."""
+    require(
+        1 <= value <= MAX_WIDTH,
+        f"{name} must be in [1, {MAX_WIDTH}], got {value}",
+    )
+
+
 def check_run_fields(cfg: Any) -> None:
     """Refuse bad values of the fields every agent's config has (DQN, SAC,
     DDPG, TD3), naming the field: the budget, the optimiser, the replay,
-    the target networks, the seed's options, evaluation and checkpoints."""
+    the target networks, the seed's options, evaluation and checkpoints.
+    Every float field of the config must be finite."""
+    for field in dataclasses.fields(cfg):
+        value = getattr(cfg, field.name)
+        require(
+            not isinstance(value, float) or math.isfinite(value),
+            f"{field.name} must be a finite number, got {value}",
+        )
+    require(
+        isinstance(cfg.seed, int) and 0 <= cfg.seed < SEED_LIMIT,
+        f"seed must be an integer in [0, 2**31), got {cfg.seed}",
+    )
+    require(
+        cfg.threads is None or 1 <= cfg.threads <= 1024,
+        f"threads must be >= 1 (or None for torch's default), got "
+        f"{cfg.threads}",
+    )
+    require(
+        cfg.max_episode_steps is None or cfg.max_episode_steps >= 1,
+        f"max_episode_steps must be >= 1 (or None for the env's limit), "
+        f"got {cfg.max_episode_steps}",
+    )
+    require(
+        cfg.eval_max_steps is None or cfg.eval_max_steps >= 1,
+        f"eval_max_steps must be >= 1 (or None to play episodes out), got "
+        f"{cfg.eval_max_steps}",
+    )
+    require(
+        cfg.buffer_size <= MAX_BUFFER,
+        f"buffer_size must be at most {MAX_BUFFER:,}, got {cfg.buffer_size}",
+    )
     require(cfg.total_steps >= 1, "total_steps must be >= 1")
     require(
         0.0 <= cfg.gamma <= 1.0, f"gamma must be in [0, 1], got {cfg.gamma}"
     )
-    require(cfg.lr > 0, f"lr must be > 0, got {cfg.lr}")
+    require(
+        math.isfinite(cfg.lr) and cfg.lr > 0,
+        f"lr must be a finite number > 0, got {cfg.lr}",
+    )
     require(
         cfg.batch_size >= 1, f"batch_size must be >= 1, got {cfg.batch_size}"
     )
@@ -113,13 +199,58 @@ def check_run_fields(cfg: Any) -> None:
         cfg.target_update_every >= 1,
         f"target_update_every must be >= 1, got {cfg.target_update_every}",
     )
-    require(cfg.n_step >= 1, f"n_step must be >= 1, got {cfg.n_step}")
+    require(
+        1 <= cfg.n_step <= 1000,
+        f"n_step must be in [1, 1000], got {cfg.n_step}",
+    )
     require(cfg.sigma0 >= 0, f"sigma0 must be >= 0, got {cfg.sigma0}")
     require(cfg.eval_episodes >= 0, "eval_episodes must be >= 0")
     require(cfg.checkpoint_every >= 1, "checkpoint_every must be >= 1")
     require(
         cfg.stop_return is None or math.isfinite(cfg.stop_return),
         f"stop_return must be a finite number or None, got {cfg.stop_return}",
+    )
+
+
+# Fields that do not change what a run computes: where it is written, how
+# it reports, how fast it runs, what its checkpoints hold. A resume
+# ignores them; ``total_steps`` may also grow.
+RESUME_IGNORED = (
+    "run_dir",
+    "progress",
+    "tensorboard",
+    "threads",
+    "checkpoint_every",
+    "save_replay",
+)
+
+
+def check_resume_config(
+    saved: dict, current: dict, path: Path | str, step: int
+) -> None:
+    """Refuse to resume a checkpoint written with settings that change
+    the run, naming each differing field (``RESUME_IGNORED`` fields and a
+    raised ``total_steps`` are allowed)."""
+    names = sorted(
+        (set(saved) | set(current)) - set(RESUME_IGNORED) - {"total_steps"}
+    )
+    differ = [
+        f"{n} ({saved.get(n)!r} in the checkpoint, {current.get(n)!r} now)"
+        for n in names
+        if saved.get(n) != current.get(n)
+    ]
+    if differ:
+        raise RLTeachError(
+            f"{path} was written with a different config: "
+            + "; ".join(differ)
+            + ". Resume with the checkpoint's values, or start a new run "
+            "(another --run-dir, or --overwrite)"
+        )
+    total = current.get("total_steps", step)
+    require(
+        total >= step,
+        f"total_steps ({total}) is below the checkpoint's step ({step}); "
+        "a resume can only keep or raise total_steps",
     )
 
 
@@ -130,13 +261,30 @@ def read_log(path: Path) -> list[dict[str, str]]:
 
 
 def truncate_log(path: Path, max_step: int) -> None:
-    """Drop rows logged after ``max_step`` (used when resuming a run)."""
+    """Drop rows logged after ``max_step`` (used when resuming a run).
+
+    A row whose step is not a number raises :class:`RLTeachError` naming
+    the file and the line.
+    """
     if not Path(path).exists():
         return
+    rows = []
     with open(path, newline="") as f:
         reader = csv.DictReader(f)
         fields = reader.fieldnames or []
-        rows = [r for r in reader if int(float(r["step"])) <= max_step]
+        for row in reader:
+            try:
+                step = float(row.get("step") or "")
+                if not math.isfinite(step):
+                    raise ValueError(step)
+            except ValueError:
+                raise RLTeachError(
+                    f"{path}, line {reader.line_num}: not a log row (its "
+                    f"step is {row.get('step')!r}); delete that line, or "
+                    "start the run afresh with --overwrite"
+                ) from None
+            if int(step) <= max_step:
+                rows.append(row)
     buf = io.StringIO()
     writer = csv.DictWriter(buf, fieldnames=fields)
     writer.writeheader()
@@ -166,8 +314,63 @@ class RunDir:
     def last_checkpoint(self) -> Path:
         return self.checkpoints / "last.pt"
 
+    def holds_run(self) -> bool:
+        """Whether the folder holds (part of) a run: a config, a log or a
+        checkpoint."""
+        return (
+            self.config_path.exists()
+            or self.log_path.exists()
+            or (self.checkpoints.is_dir() and any(self.checkpoints.iterdir()))
+        )
+
+    def prepare(self, resume: bool, overwrite: bool = False) -> None:
+        """Make the folder ready for a start: refuse to reuse a folder
+        that holds a run (unless ``resume`` or ``overwrite``), empty it
+        for ``overwrite``, and remove temporary files a killed write left
+        behind."""
+        require(
+            not (resume and overwrite),
+            "--resume and --overwrite exclude each other: resume continues "
+            "the run in the folder, overwrite replaces it",
+        )
+        if not resume and self.holds_run():
+            require(
+                overwrite,
+                f"{self.path} already holds a run; pass --resume to "
+                "continue it, --overwrite to replace it, or pick another "
+                "--run-dir",
+            )
+            self.clear()
+        self.remove_temp_files()
+
+    def clear(self) -> None:
+        """Remove the folder's contents (what an earlier run wrote)."""
+        try:
+            for entry in self.path.iterdir():
+                if entry.is_dir() and not entry.is_symlink():
+                    shutil.rmtree(entry)
+                else:
+                    entry.unlink()
+        except OSError as exc:
+            raise disk_error(self.path, exc) from None
+
+    def remove_temp_files(self) -> list[Path]:
+        """Delete the temporary files of interrupted atomic writes."""
+        removed = []
+        for folder in (self.path, self.checkpoints):
+            if not folder.is_dir():
+                continue
+            for entry in folder.iterdir():
+                if _TEMP_NAME.match(entry.name) and entry.is_file():
+                    entry.unlink(missing_ok=True)
+                    removed.append(entry)
+        return removed
+
     def create(self, config: dict) -> RunDir:
-        self.checkpoints.mkdir(parents=True, exist_ok=True)
+        try:
+            self.checkpoints.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise disk_error(self.checkpoints, exc) from None
         text = json.dumps(config, indent=2, sort_keys=True)
         write_atomic(self.config_path, text.encode())
         return self
