@@ -507,7 +507,7 @@ def test_seeds_per_process_passes_seeds_to_a_batched_train(
     calls = []
     real_train = sac.train
 
-    def train(cfg, resume=False, stop_at=None, seeds=None):
+    def train(cfg, resume=False, stop_at=None, overwrite=False, seeds=None):
         calls.append((cfg.run_dir, seeds, resume))
         records = [
             real_train(
@@ -515,6 +515,7 @@ def test_seeds_per_process_passes_seeds_to_a_batched_train(
                     cfg, seed=k, run_dir=f"{cfg.run_dir}-s{k}"
                 ),
                 resume=resume,
+                overwrite=overwrite,
             )
             for k in seeds
         ]
