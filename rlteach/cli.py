@@ -1,4 +1,5 @@
-"""The command line: ``rlteach train | eval | render | book | assign | bench``.
+"""The command line: ``rlteach train | eval | render | book | lab | assign |
+bench``.
 
 Each subcommand is a thin layer over the library. A user error (an
 :class:`~rlteach.errors.RLTeachError`) prints one line, ``error: ...``,
@@ -31,6 +32,7 @@ commands:
   plot RUN...    plot learning curves of run folders to a PNG
   render PATH    write a video of a run folder, checkpoint or `random`
   book           execute the chapters and build the HTML book
+  lab            open the book in JupyterLab (chapters as notebooks)
   assign         build or grade the classroom assignments
   bench          run the speed and memory benchmarks
 
@@ -208,6 +210,7 @@ COMMANDS = {
     "plot": cmd_plot,
     "render": lambda argv: _delegate("rlteach.render", argv),
     "book": lambda argv: _delegate("rlteach.book", argv),
+    "lab": lambda argv: _delegate("rlteach.lab", argv),
     "assign": lambda argv: _delegate("rlteach.assign", argv),
     "bench": lambda argv: _delegate("rlteach.bench", argv),
 }
