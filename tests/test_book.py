@@ -44,9 +44,9 @@ jupytext:
     format_name: myst
     format_version: 0.13
 kernelspec:
-  display_name: Python 3
-  language: python
   name: python3
+  display_name: Python 3 (ipykernel)
+  language: python
 ---
 """
 NONEXISTING = "toctree contains reference to nonexisting document"
