@@ -106,10 +106,9 @@ def test_chapter_executes(chapter):
         pytest.fail(str(exc), pytrace=False)
 
 
-def test_html_builds_offline_without_executing(tmp_path):
-    result = book.build_html(
-        BOOK, out=tmp_path / "_build", execute_notebooks="off"
-    )
+def test_html_builds_offline_without_executing(book_html):
+    # the build is conftest's book_html, shared with tests/test_browser.py
+    result = book_html
     html = result.html
     present = [
         e for e in book.toc_entries(BOOK) if (BOOK / f"{e}.md").is_file()
