@@ -8,6 +8,7 @@ tests/test_browser.py does the same in a real browser.
 from __future__ import annotations
 
 import json
+import re
 import shutil
 import subprocess
 from pathlib import Path
@@ -174,3 +175,17 @@ def test_checkpoints_are_ignored_by_git():
         cwd=ROOT,
     )
     assert out.returncode == 0
+
+
+def test_no_code_cell_ends_by_printing_a_torch_generator():
+    """``torch.manual_seed(0)`` as a cell's last line shows
+    ``<torch._C.Generator at 0x...>`` on the page; assign it instead."""
+    bad = []
+    for chapter in CHAPTERS:
+        path = BOOK / f"{chapter}.md"
+        for cell in book.read_chapter(path).cells:
+            lines = [s for s in cell.source.splitlines() if s.strip()]
+            if cell.cell_type == "code" and lines:
+                if re.match(r"torch\.(random\.)?manual_seed\(", lines[-1]):
+                    bad.append(f"{path.name}: {lines[-1]}")
+    assert not bad, "write `_ = torch.manual_seed(...)`:\n" + "\n".join(bad)
