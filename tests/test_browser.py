@@ -26,8 +26,9 @@ BOOK = ROOT / "book"
 CHROMIUM = Path(os.environ.get("RLTEACH_CHROMIUM", "/usr/bin/chromium"))
 #: the chapter opened in JupyterLab: short, with equations, plots, a video
 LAB_CHAPTER = "04_dueling.md"
-#: seconds to run every cell of LAB_CHAPTER (it takes about 40 on a laptop)
-RUN_BUDGET_S = 400
+#: seconds to run every cell of LAB_CHAPTER (about 40 on a laptop); a
+#: slower or busier machine may set RLTEACH_BROWSER_BUDGET_S
+RUN_BUDGET_S = float(os.environ.get("RLTEACH_BROWSER_BUDGET_S", "400"))
 
 
 def _chromium(playwright):
