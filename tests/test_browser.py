@@ -210,8 +210,8 @@ def test_a_chapter_opens_runs_and_saves_unchanged_in_jupyterlab(lab_server):
                     errors
                 )
                 assert panel.locator(".jp-OutputArea-output img").count() >= 1
-                # progress bars are widgets
-                assert panel.locator(".widget-progress").count() >= 1
+                # progress bars are widgets (ipywidgets 8's horizontal bar)
+                assert panel.locator(".widget-hprogress").count() >= 1
                 video = panel.locator(".jp-OutputArea-output video").first
                 video.wait_for(state="attached", timeout=30_000)
                 video.scroll_into_view_if_needed()
