@@ -1,5 +1,5 @@
-"""The command line: ``rlteach train | eval | plot | render | book | assign |
-bench | results``.
+"""The command line: ``rlteach train | eval | plot | render | book | lab |
+assign | bench | sweep | results``.
 
 Each subcommand is a thin layer over the library. A user error (an
 :class:`~rlteach.errors.RLTeachError`) prints one line, ``error: ...``,
@@ -34,6 +34,7 @@ commands:
   plot RUN...    plot learning curves of run folders to a PNG
   render PATH    write a video of a run folder, checkpoint or `random`
   book           execute the chapters and build the HTML book
+  lab            open the book in JupyterLab (chapters as notebooks)
   assign         build or grade the classroom assignments
   bench          run the speed and memory benchmarks
   results        publish a finished run into results/, list results/
@@ -241,6 +242,7 @@ COMMANDS = {
     "plot": cmd_plot,
     "render": lambda argv: _delegate("rlteach.render", argv),
     "book": lambda argv: _delegate("rlteach.book", argv),
+    "lab": lambda argv: _delegate("rlteach.lab", argv),
     "assign": lambda argv: _delegate("rlteach.assign", argv),
     "bench": lambda argv: _delegate("rlteach.bench", argv),
     "results": lambda argv: _delegate("rlteach.results", argv),

@@ -44,9 +44,9 @@ jupytext:
     format_name: myst
     format_version: 0.13
 kernelspec:
-  display_name: Python 3
-  language: python
   name: python3
+  display_name: Python 3 (ipykernel)
+  language: python
 ---
 """
 NONEXISTING = "toctree contains reference to nonexisting document"
@@ -120,7 +120,10 @@ def test_the_generated_pages_are_notebooks():
 
 
 @pytest.mark.parametrize("page", PAGES)
-def test_generated_page_executes(page):
+def test_page_executes(page):
+    """The pages of the toc that are notebooks but not chapters (the
+    intro, the results page, the course page) execute; the intro and the
+    results page say what results/ holds."""
     try:
         nb, _ = book.execute(
             BOOK / f"{page}.md", timeout=120, cwd=BOOK, threads=_threads()
@@ -134,13 +137,13 @@ def test_generated_page_executes(page):
     )
     from rlteach import results
 
-    assert results.describe(results.summaries()) in text
+    if page in ("intro", "results"):
+        assert results.describe(results.summaries()) in text
 
 
-def test_html_builds_offline_without_executing(tmp_path):
-    result = book.build_html(
-        BOOK, out=tmp_path / "_build", execute_notebooks="off"
-    )
+def test_html_builds_offline_without_executing(book_html):
+    # the build is conftest's book_html, shared with tests/test_browser.py
+    result = book_html
     html = result.html
     present = [
         e for e in book.toc_entries(BOOK) if (BOOK / f"{e}.md").is_file()
