@@ -11,17 +11,24 @@ and tests, public and hidden, each worth some points. This module
   and an autograder zip (every test);
 - grades submissions locally with ``otter run``: no Docker, no
   database, a time limit on every cell and every test, and a per-test
-  score table;
+  score table; written answers (otter's ``manual: true`` questions) are
+  listed in it as graded by hand, with their points, from the rubric in
+  the instructor's copy;
+- optionally writes a Gradescope autograder zip per assignment (the
+  otter zip, plus the pinned requirements and the ``rlteach`` sources,
+  which Gradescope installs);
 - provides the helpers the tests call inside the grading kernel
   (:func:`call`, :func:`expect_close`, :func:`expect_shape`,
-  :func:`expect`), which turn a wrong answer, an exception or an
-  infinite loop into a message that says which case failed and what was
-  expected.
+  :func:`expect`, and :func:`expect_expression` and
+  :func:`expect_limit` for derived formulas, in sympy), which turn a
+  wrong answer, an exception or an infinite loop into a message that
+  says which case failed and what was expected.
 
 Command line::
 
     rlteach assign list
-    rlteach assign build [--out dist/assignments] [--check] [NAME ...]
+    rlteach assign build [--out dist/assignments] [--check] [--gradescope]
+                         [NAME ...]
     rlteach assign grade SUBMISSION.ipynb [...] [--assignment NAME]
                          [--autograder ZIP] [--dist dist/assignments]
                          [--timeout S] [--cell-timeout S] [--jobs N]
@@ -61,16 +68,20 @@ from rlteach.errors import RLTeachError, require
 __all__ = [
     "Built",
     "GradeReport",
+    "as_expression",
     "TestRow",
     "build",
     "call",
     "expect",
     "expect_close",
+    "expect_expression",
+    "expect_limit",
     "expect_shape",
     "format_report",
     "grade",
     "main",
     "masters",
+    "write_gradescope_zip",
 ]
 
 DEFAULT_DIST = Path("dist") / "assignments"
@@ -389,6 +400,125 @@ def expect_close(
         )
 
 
+def _stub(got: Any) -> bool:
+    return got is None or got is Ellipsis
+
+
+def as_expression(
+    got: Any, symbols: dict[str, Any], case: str, what: str = "the answer"
+):
+    """``got`` (a sympy expression, a number or a string) as sympy; an
+    ``AssertionError`` naming the case for the stub or anything else."""
+    import sympy as sp
+
+    if _stub(got):
+        raise AssertionError(
+            f"{case}: {what} is still the `...` stub (or None): assign it "
+            "a sympy expression"
+        )
+    if isinstance(got, str):
+        try:
+            return sp.sympify(got, locals=dict(symbols))
+        except (sp.SympifyError, SyntaxError, TypeError) as exc:
+            raise AssertionError(
+                f"{case}: {what} {got!r} is not a formula sympy can read "
+                f"({type(exc).__name__})"
+            ) from None
+    if isinstance(got, sp.Basic | int | float):
+        return sp.sympify(got)
+    raise AssertionError(
+        f"{case}: {what} should be a sympy expression, got a "
+        f"{type(got).__name__}"
+    )
+
+
+def expect_expression(
+    got: Any,
+    expected: Any,
+    case: str,
+    *,
+    symbols: dict[str, Any],
+    points: Sequence[dict[str, float]],
+    what: str = "the expression",
+    rtol: float = 1e-9,
+) -> None:
+    r"""Fail unless the sympy expression ``got`` equals ``expected``.
+
+    Equal means: the difference simplifies to 0, or (where ``simplify``
+    cannot tell) the two agree at every one of ``points``. ``got`` may use
+    only ``symbols`` (``name -> sympy Symbol``); a string is read with
+    them. The failure message gives the first point where the two differ
+    (values, never the expected formula: public tests must not hand out
+    the answer).
+    """
+    import sympy as sp
+
+    g = as_expression(got, symbols, case, what)
+    e = sp.sympify(expected)
+    allowed = set(symbols.values())
+    stray = sorted(str(x) for x in g.free_symbols - allowed)
+    if stray:
+        raise AssertionError(
+            f"{case}: {what} uses {', '.join(stray)}; use only "
+            f"{', '.join(sorted(symbols))} (the symbols defined above)"
+        )
+    with contextlib.suppress(Exception):
+        if sp.simplify(g - e) == 0:
+            return
+    for point in points:
+        subs = {symbols[k]: v for k, v in point.items()}
+        try:
+            gv = complex(g.subs(subs).evalf())
+        except (TypeError, ValueError):
+            gv = complex("nan")
+        ev = complex(e.subs(subs).evalf())
+        if not abs(gv - ev) <= rtol * max(1.0, abs(ev)):
+            at = ", ".join(f"{k}={v:g}" for k, v in point.items())
+            shown = f"{gv.real:.6g}" if gv.imag == 0 else f"{gv:.6g}"
+            raise AssertionError(
+                f"{case}: {what} is wrong: at {at} it is {shown}, the "
+                f"right one is {ev.real:.6g}"
+            )
+
+
+def expect_limit(
+    got: Any,
+    variable: str,
+    to: Any,
+    expected: Any,
+    case: str,
+    *,
+    symbols: dict[str, Any],
+    direction: str = "+",
+    what: str = "the expression",
+) -> None:
+    r"""Fail unless ``got`` tends to ``expected`` as ``variable -> to``.
+
+    ``to`` and ``expected`` are sympy values (``sympy.oo`` allowed);
+    ``direction`` is ``"+"`` or ``"-"`` (the side of a finite ``to``).
+    """
+    import sympy as sp
+
+    g = as_expression(got, symbols, case, what)
+    x = symbols[variable]
+    try:
+        value = sp.limit(g, x, to, direction)
+    except Exception as exc:  # noqa: BLE001 - sympy's many failures
+        raise AssertionError(
+            f"{case}: sympy cannot take the limit of {what} as {variable} "
+            f"-> {to} ({type(exc).__name__}); simplify it"
+        ) from None
+    with contextlib.suppress(Exception):
+        if sp.simplify(value - sp.sympify(expected)) == 0:
+            return
+    if value == expected:
+        return
+    raise AssertionError(
+        f"{case}: as {variable} -> {to}, {what} tends to {value}, which "
+        "is not the right limit"
+    )
+
+
 # --------------------------------------------------------------------------
 # the masters
 
@@ -468,10 +598,20 @@ class Built:
     questions: dict[str, float]
     tests: int
     seconds: float
+    #: the written questions graded by hand: name -> points
+    manual: dict[str, float] = field(default_factory=dict)
+    #: the Gradescope autograder zip, when asked for
+    gradescope: Path | None = None
 
     @property
     def points(self) -> float:
+        """Points of the autograded tests."""
         return float(sum(self.questions.values()))
+
+    @property
+    def manual_points(self) -> float:
+        """Points graded by hand, with the rubric."""
+        return float(sum(self.manual.values()))
 
 
 @dataclass
@@ -510,6 +650,45 @@ def _tests_in_zip(zip_path: Path) -> list[_TestInfo]:
                     )
                 )
     return out
+
+
+#: the member of an autograder zip that lists the hand-graded questions
+MANUAL_MEMBER = "rlteach_manual.json"
+
+_QUESTION_CELL = re.compile(
+    r"^```\{raw-cell\}\s*\n# BEGIN QUESTION\s*\n(.*?)^```", re.M | re.S
+)
+
+
+def _manual_questions(master: Path) -> dict[str, float]:
+    """``name -> points`` of the master's ``manual: true`` questions."""
+    import yaml
+
+    found = {}
+    text = master.read_text(encoding="utf-8")
+    for m in _QUESTION_CELL.finditer(text):
+        config = yaml.safe_load(m.group(1)) or {}
+        if config.get("manual"):
+            points = config.get("points")
+            require(
+                isinstance(points, int | float) and points > 0,
+                f"{master}: manual question {config.get('name')!r} needs "
+                "`points:` (a positive number)",
+            )
+            found[str(config["name"])] = float(points)
+    return found
+
+
+def _manual_in_zip(zip_path: Path) -> dict[str, float]:
+    """The hand-graded questions an autograder zip lists (none for a zip
+    built without them)."""
+    with zipfile.ZipFile(zip_path) as z:
+        if MANUAL_MEMBER not in z.namelist():
+            return {}
+        return {
+            str(k): float(v)
+            for k, v in json.loads(z.read(MANUAL_MEMBER)).items()
+        }
 
 
 def _to_ipynb(master: Path, dest: Path) -> None:
@@ -559,6 +738,10 @@ def build_one(master: Path, out: Path) -> Built:
         )
         autograder = result / "autograder" / f"{name}-autograder.zip"
         zips[0].rename(autograder)
+        manual = _manual_questions(master)
+        if manual:
+            with zipfile.ZipFile(autograder, "a") as z:
+                z.writestr(MANUAL_MEMBER, json.dumps(manual, indent=2))
         infos = _tests_in_zip(autograder)
         require(infos, f"{master} has no tests")
         questions: dict[str, float] = {}
@@ -582,6 +765,7 @@ def build_one(master: Path, out: Path) -> Built:
         questions=questions,
         tests=len(infos),
         seconds=time.perf_counter() - start,
+        manual=manual,
     )
 
 
@@ -596,9 +780,13 @@ def _write_manifest(out: Path, built: list[Built]) -> None:
             "points": b.points,
             "questions": b.questions,
             "tests": b.tests,
+            "manual_points": b.manual_points,
+            "manual": b.manual,
             "student": str(b.student.relative_to(out)),
             "autograder": str(b.autograder.relative_to(out)),
         }
+        if b.gradescope is not None:
+            data[b.name]["gradescope"] = str(b.gradescope.relative_to(out))
     data = dict(sorted(data.items()))
     tmp = path.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
@@ -611,13 +799,17 @@ def build(
     *,
     folder: str | os.PathLike | None = None,
     progress: bool = True,
+    gradescope: bool = False,
 ) -> list[Built]:
     """Build the named assignments (all by default) into ``out``.
 
     Writes ``out/<name>/student/<name>.ipynb`` (hand this out),
     ``out/<name>/autograder/<name>-autograder.zip`` (grade with it),
-    ``out/<name>/autograder/<name>.ipynb`` (the solution) and
-    ``out/manifest.json`` (points per assignment and question).
+    ``out/<name>/autograder/<name>.ipynb`` (the solution, and the rubric
+    of every written question) and ``out/manifest.json`` (points per
+    assignment and question). With ``gradescope``, also
+    ``out/<name>/autograder/<name>-gradescope.zip``
+    (:func:`write_gradescope_zip`).
     """
     selected = _select(names, folder)
     out = Path(out)
@@ -626,17 +818,113 @@ def build(
         if progress:
             print(f"[{i}/{len(selected)}] {name} ...", end="", flush=True)
         b = build_one(path, out)
+        if gradescope:
+            b.gradescope = write_gradescope_zip(b)
         built.append(b)
         if progress:
+            by_hand = f" + {b.manual_points:g} by hand" if b.manual else ""
             print(
                 f" {len(b.questions)} question(s), {b.tests} tests, "
-                f"{b.points:g} points ({b.seconds:.1f} s)",
+                f"{b.points:g} points{by_hand} ({b.seconds:.1f} s)",
                 flush=True,
             )
     _write_manifest(out, built)
     if progress:
         print(f"wrote {out}/ (student notebooks in */student/)")
     return built
+
+
+# --------------------------------------------------------------------------
+# Gradescope
+
+#: where Gradescope's image finds the torch CPU wheels
+TORCH_CPU_INDEX = "https://download.pytorch.org/whl/cpu"
+#: where the rlteach sources lie inside a Gradescope zip (and so in
+#: /autograder/source/ on Gradescope)
+GRADESCOPE_SOURCE = "rlteach-src"
+
+
+def gradescope_requirements() -> list[str]:
+    """The pip lines a Gradescope autograder installs: the exact pins of
+    the library and of its ``assign`` extra, from ``pyproject.toml``, the
+    torch CPU index, and the ``rlteach`` sources the zip carries."""
+    import tomllib
+
+    from rlteach.book import repo_root
+
+    path = repo_root() / "pyproject.toml"
+    require(
+        path.is_file(),
+        f"no {path}: a Gradescope zip is built from a checkout of the "
+        "repository (it carries the library's sources)",
+    )
+    project = tomllib.loads(path.read_text(encoding="utf-8"))["project"]
+    pins = list(project["dependencies"])
+    for line in project["optional-dependencies"]["assign"]:
+        # otter's own environment already pins otter-grader
+        if line not in pins and not line.startswith("otter-grader"):
+            pins.append(line)
+    return [
+        f"--extra-index-url {TORCH_CPU_INDEX}",
+        *pins,
+        f"/autograder/source/{GRADESCOPE_SOURCE}",
+    ]
+
+
+def _source_files() -> list[tuple[Path, str]]:
+    """``(file, name in the zip)`` of what ``pip install`` of the library
+    needs: ``pyproject.toml``, ``README.md`` and the package."""
+    from rlteach.book import repo_root
+
+    root = repo_root()
+    files = [root / "pyproject.toml", root / "README.md"]
+    files += sorted(
+        p
+        for p in (root / "rlteach").rglob("*.py")
+        if "__pycache__" not in p.parts
+    )
+    for f in files:
+        require(f.is_file(), f"{f} is missing: build from a full checkout")
+    return [(f, f"{GRADESCOPE_SOURCE}/{f.relative_to(root)}") for f in files]
+
+
+def write_gradescope_zip(b: Built) -> Path:
+    """Write ``<name>-gradescope.zip`` beside ``b``'s autograder zip.
+
+    It is otter's autograder zip (``run_autograder``, ``setup.sh``, the
+    tests, ``otter_config.json``) with its ``environment.yml`` extended
+    by the pins of :func:`gradescope_requirements` (also written as
+    ``requirements.txt``), Python set to this interpreter's version, and
+    the library's sources under ``rlteach-src/``: upload it as the
+    programming assignment's autograder. Offline: nothing is downloaded
+    here (Gradescope installs the pins when it builds its image).
+    """
+    import yaml
+
+    reqs = gradescope_requirements()
+    dest = b.autograder.with_name(f"{b.name}-gradescope.zip")
+    tmp = dest.with_name(dest.name + ".tmp")
+    python = f"{sys.version_info.major}.{sys.version_info.minor}"
+    with zipfile.ZipFile(b.autograder) as src:
+        env = yaml.safe_load(src.read("environment.yml"))
+        deps = []
+        for dep in env["dependencies"]:
+            if isinstance(dep, str) and dep.startswith("python="):
+                dep = f"python={python}"
+            if isinstance(dep, dict) and "pip" in dep:
+                dep = {"pip": [*dep["pip"], *reqs]}
+            deps.append(dep)
+        env["dependencies"] = deps
+        with zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED) as z:
+            for item in src.infolist():
+                if item.filename != "environment.yml":
+                    z.writestr(item, src.read(item))
+            z.writestr("environment.yml", yaml.safe_dump(env, sort_keys=False))
+            z.writestr("requirements.txt", "\n".join(reqs) + "\n")
+            for path, arcname in _source_files():
+                z.write(path, arcname)
+    tmp.replace(dest)
+    return dest
 
 
 # --------------------------------------------------------------------------
@@ -654,10 +942,13 @@ class TestRow:
     earned: float
     message: str = ""
     about: str = ""  # what the test checks (its docstring)
+    #: a written answer, graded by hand with the rubric (never counted
+    #: in the autograded total)
+    manual: bool = False
 
     @property
     def passed(self) -> bool:
-        return self.earned >= self.points and not self.message
+        return self.manual or (self.earned >= self.points and not self.message)
 
 
 @dataclass
@@ -673,19 +964,30 @@ class GradeReport:
 
     @property
     def total(self) -> float:
-        return float(sum(r.earned for r in self.rows))
+        """Autograded points earned."""
+        return float(sum(r.earned for r in self.rows if not r.manual))
 
     @property
     def possible(self) -> float:
-        return float(sum(r.points for r in self.rows))
+        """Autograded points possible."""
+        return float(sum(r.points for r in self.rows if not r.manual))
+
+    @property
+    def manual_points(self) -> float:
+        """Points of the written answers, left to the grader's rubric."""
+        return float(sum(r.points for r in self.rows if r.manual))
 
     @property
     def percent(self) -> float:
         return 100.0 * self.total / self.possible if self.possible else 0.0
 
     def scores(self) -> dict[str, float]:
-        """``"question/test" -> points earned``."""
-        return {f"{r.question}/{r.test}": r.earned for r in self.rows}
+        """``"question/test" -> points earned`` (autograded tests)."""
+        return {
+            f"{r.question}/{r.test}": r.earned
+            for r in self.rows
+            if not r.manual
+        }
 
     def failed(self) -> list[str]:
         """``"question/test"`` of every test that lost points."""
@@ -693,7 +995,11 @@ class GradeReport:
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
-        d.update(total=self.total, possible=self.possible)
+        d.update(
+            total=self.total,
+            possible=self.possible,
+            manual_points=self.manual_points,
+        )
         return d
 
 
@@ -1189,6 +1495,7 @@ class _Job:
     zip_path: Path
     infos: list[_TestInfo]
     start: float
+    manual: dict[str, float] = field(default_factory=dict)
 
 
 def _check_limits(engine: str, timeout: float, cell_timeout: float) -> None:
@@ -1210,7 +1517,15 @@ def _prepare(submission, assignment, autograder, dist) -> _Job:
     name, zip_path = _resolve_autograder(
         nb, path, assignment, autograder, Path(dist)
     )
-    return _Job(path, nb, name, zip_path, _tests_in_zip(zip_path), start)
+    return _Job(
+        path,
+        nb,
+        name,
+        zip_path,
+        _tests_in_zip(zip_path),
+        start,
+        _manual_in_zip(zip_path),
+    )
 
 
 def _run(
@@ -1231,6 +1546,19 @@ def _run(
         rows, notes, status = _grade_in_process(
             job.nb, job.zip_path, job.infos, timeout, cell_timeout
         )
+    rows = rows + [
+        TestRow(
+            question,
+            "written",
+            False,
+            points,
+            0.0,
+            "",
+            "graded by hand: the rubric is in the instructor's copy",
+            manual=True,
+        )
+        for question, points in job.manual.items()
+    ]
     return GradeReport(
         submission=str(job.path),
         assignment=job.name,
@@ -1251,6 +1579,12 @@ def format_report(report: GradeReport, failures: bool = True) -> str:
         f"  {'question':<{q_w}}  {'test':<{t_w}}  {'tests':<6}  points",
     ]
     for r in report.rows:
+        if r.manual:
+            lines.append(
+                f"  {r.question:<{q_w}}  {r.test:<{t_w}}  {'manual':<6}  "
+                f"? / {r.points:g}  by hand (rubric)"
+            )
+            continue
         vis = "hidden" if r.hidden else "public"
         mark = "ok" if r.passed else "FAIL"
         lines.append(
@@ -1259,7 +1593,12 @@ def format_report(report: GradeReport, failures: bool = True) -> str:
         )
     lines.append(
         f"  total: {report.total:g} / {report.possible:g} "
-        f"({report.percent:.1f}%)"
+        f"({report.percent:.1f}%) autograded"
+        + (
+            f"; {report.manual_points:g} more points graded by hand"
+            if report.manual_points
+            else ""
+        )
     )
     bad = [r for r in report.rows if r.message]
     if failures and bad:
@@ -1284,7 +1623,15 @@ def _write_csv(path: Path, reports: list[GradeReport]) -> None:
     with open(tmp, "w", newline="", encoding="utf-8") as f:
         w = csv.writer(f)
         w.writerow(
-            ["submission", "assignment", "status", "total", "possible"] + tests
+            [
+                "submission",
+                "assignment",
+                "status",
+                "total",
+                "possible",
+                "manual_points",
+            ]
+            + tests
         )
         for rep in reports:
             scores = rep.scores()
@@ -1295,6 +1642,7 @@ def _write_csv(path: Path, reports: list[GradeReport]) -> None:
                     rep.status,
                     f"{rep.total:g}",
                     f"{rep.possible:g}",
+                    f"{rep.manual_points:g}",
                 ]
                 + [f"{scores[t]:g}" if t in scores else "" for t in tests]
             )
@@ -1329,6 +1677,13 @@ def _parser() -> argparse.ArgumentParser:
         action="store_true",
         help="then grade each solution (must score 100%%) and each "
         "student notebook (should score 0), in process",
+    )
+    b.add_argument(
+        "--gradescope",
+        action="store_true",
+        help="also write <name>-gradescope.zip (otter's autograder with "
+        "the pinned requirements and the library's sources, for "
+        "Gradescope)",
     )
     g = sub.add_parser(
         "grade",
@@ -1378,20 +1733,23 @@ def _cmd_list() -> int:
     print(f"{len(found)} assignments in {assignments_dir()}:")
     for name, path in found.items():
         text = path.read_text(encoding="utf-8")
+        manual = _manual_questions(path)
         points = sum(
             float(p)
             for p in re.findall(r"^points:\s*([0-9.]+)\s*$", text, re.M)
-        )
+        ) - sum(manual.values())
         title = re.search(r"^# (?!ASSIGNMENT|BEGIN|END)(.+)$", text, re.M)
+        by_hand = sum(manual.values())
         print(
-            f"  {name:<16} {points:>5g} points  "
-            f"{title.group(1) if title else ''}"
+            f"  {name:<16} {points:>5g} points"
+            + (f" + {by_hand:g} by hand" if by_hand else "")
+            + f"  {title.group(1) if title else ''}"
         )
     return 0
 
 
 def _cmd_build(args) -> int:
-    built = build(args.names, args.out)
+    built = build(args.names, args.out, gradescope=args.gradescope)
     if not args.check:
         return 0
     problems = []
