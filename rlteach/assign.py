@@ -44,6 +44,7 @@ import inspect
 import io
 import json
 import math
+import numbers
 import os
 import re
 import shutil
@@ -424,7 +425,7 @@ def as_expression(
                 f"{case}: {what} {got!r} is not a formula sympy can read "
                 f"({type(exc).__name__})"
             ) from None
-    if isinstance(got, sp.Basic | int | float):
+    if isinstance(got, sp.Basic | numbers.Number):
         return sp.sympify(got)
     raise AssertionError(
         f"{case}: {what} should be a sympy expression, got a "
