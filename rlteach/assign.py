@@ -1183,7 +1183,7 @@ def _worker(
     import otter.run
 
     infos = _tests_in_zip(Path(autograder))
-    check_limit = timeout * (len(infos) + 2) + 60.0
+    check_limit = timeout * (len(infos) + 2) + 60.0 + _run_seconds(autograder)
 
     def cell_limit(c) -> int:
         src = c.get("source", "")
@@ -1293,6 +1293,19 @@ def _kill_tree(proc: subprocess.Popen) -> None:
         proc.wait(timeout=10)
 
 
+def _run_seconds(zip_path: str | os.PathLike) -> float:
+    """Seconds the tests of an autograder may spend on training runs:
+    :data:`rlteach.coursework.GRADED_RUN_LIMIT` when a test calls the
+    graded loop (it sets its own limit), else 0."""
+    with zipfile.ZipFile(zip_path) as z:
+        for m in z.namelist():
+            if m.startswith("tests/") and b"rlteach.coursework" in z.read(m):
+                from rlteach.coursework import GRADED_RUN_LIMIT
+
+                return GRADED_RUN_LIMIT
+    return 0.0
+
+
 def _hard_limit(
     timeout: float, cell_timeout: float, n_cells: int, n_tests: int
 ) -> float:
@@ -1309,7 +1322,9 @@ def _grade_kernel(
     cell_timeout: float,
     n_cells: int,
 ) -> tuple[list[TestRow], list[str], str]:
-    hard_limit = _hard_limit(timeout, cell_timeout, n_cells, len(infos))
+    hard_limit = _hard_limit(
+        timeout, cell_timeout, n_cells, len(infos)
+    ) + _run_seconds(zip_path)
     with tempfile.TemporaryDirectory(prefix="rlteach-grade-") as tmp:
         out = Path(tmp) / "result.json"
         log_path = Path(tmp) / "worker.log"

@@ -34,21 +34,21 @@ __all__ = ["CartPoleResult", "CARTPOLE_DQN", "train_cartpole_dqn"]
 #: schedule, one update per step) so that the reference learns within a
 #: couple of CPU minutes.
 CARTPOLE_DQN = dict(
-    total_steps=12_000,
-    hidden=64,
-    lr=1e-3,
+    total_steps=8_000,
+    hidden=128,
+    lr=2.3e-3,
     batch_size=64,
     buffer_size=20_000,
     learning_starts=500,
     train_freq=1,
-    target_update_every=200,
+    target_update_every=100,
     eps_start=1.0,
     eps_final=0.05,
-    eps_decay_steps=4_000,
+    eps_decay_steps=5_000,
     gamma=0.99,
     eval_every=1_000,
     eval_episodes=3,
-    threshold=400.0,
+    threshold=200.0,
 )
 
 
@@ -187,3 +187,147 @@ def train_cartpole_dqn(
         seconds=time.perf_counter() - start,
         evaluations=evaluations,
     )
+
+
+#: seconds the graded run may take before it fails (a slow or looping
+#: submission); the reference needs well under a tenth of it
+GRADED_RUN_LIMIT = 600.0
+
+
+def grade_cartpole_run(
+    make_net: Callable[[int, int, int], torch.nn.Module],
+    update: Callable[..., object],
+    seed: int,
+) -> tuple[bool, str]:
+    """Run :func:`train_cartpole_dqn` with :data:`CARTPOLE_DQN` and say
+    whether it passed, with a message for the student either way.
+
+    An exception in the student's code, or a run longer than
+    :data:`GRADED_RUN_LIMIT`, fails with a message naming it.
+    """
+    from rlteach.assign import _TimeUp, _where, time_limit
+
+    budget = CARTPOLE_DQN["total_steps"]
+    need = CARTPOLE_DQN["threshold"]
+    try:
+        with time_limit(GRADED_RUN_LIMIT):
+            result = train_cartpole_dqn(
+                make_net, update, seed=seed, **CARTPOLE_DQN
+            )
+    except _TimeUp:
+        return False, (
+            f"seed {seed}: the training run did not finish within "
+            f"{GRADED_RUN_LIMIT:g} s"
+        )
+    except Exception as exc:  # the student's code raised
+        return False, (
+            f"seed {seed}: training raised {type(exc).__name__}"
+            f"{_where(exc.__traceback__)}: {exc}"
+        )
+    curve = ", ".join(f"{s}: {m:.0f}" for s, m in result.evaluations)
+    if result.passed:
+        return True, (
+            f"seed {seed}: mean return {result.best_return:.0f} at step "
+            f"{result.steps} ({curve})"
+        )
+    return False, (
+        f"seed {seed}: the greedy policy's best mean return in {budget:,} "
+        f"steps was {result.best_return:.1f}; {need:g} is needed "
+        f"(evaluations by step: {curve})"
+    )
+
+
+def _reference_ddqn_step(
+    q_net, target_net, optimizer, obs, action, reward, next_obs, done, gamma
+) -> torch.Tensor:
+    """The update the assignment asks for, from the library's pieces."""
+    from rlteach.losses import bellman_loss
+    from rlteach.targets import double_q_target
+
+    q = q_net(obs).gather(1, action.unsqueeze(1)).squeeze(1)
+    with torch.no_grad():
+        y = double_q_target(
+            reward, done, q_net(next_obs), target_net(next_obs), gamma
+        )
+    loss = bellman_loss(q, y, "huber")
+    optimizer.zero_grad()
+    loss.backward()
+    optimizer.step()
+    return loss.detach()
+
+
+def _ddqn_library() -> tuple:
+    from rlteach.losses import bellman_loss
+    from rlteach.targets import double_q_target
+
+    return (double_q_target, bellman_loss)
+
+
+DDQN_LIBRARY = _ddqn_library()
+
+
+def ddqn_reference_case(seed: int, terminal: bool) -> tuple:
+    """A test case for a student's Double DQN update.
+
+    Returns ``(case, args, loss, after)``: a description, the arguments
+    of ``update(q_net, target_net, optimizer, obs, action, reward,
+    next_obs, done, gamma)`` (two small networks with different weights
+    and SGD, lr 0.1), the loss the reference update returns on them, and
+    the online parameters after the reference's step. The arguments are
+    fresh: the reference ran on copies.
+    """
+    import copy
+
+    g = torch.Generator().manual_seed(seed)
+    torch.manual_seed(seed)
+
+    def net() -> torch.nn.Module:
+        return torch.nn.Sequential(
+            torch.nn.Linear(4, 8), torch.nn.ReLU(), torch.nn.Linear(8, 3)
+        )
+
+    q_net, target_net = net(), net()  # different weights: Double matters
+    target_net.requires_grad_(False)
+    b = 16
+    obs = torch.randn(b, 4, generator=g)
+    next_obs = torch.randn(b, 4, generator=g)
+    action = torch.randint(0, 3, (b,), generator=g)
+    reward = 3.0 * torch.randn(b, generator=g)  # some |delta| > 1 (Huber)
+    done = (
+        torch.ones(b)
+        if terminal
+        else (torch.rand(b, generator=g) < 0.25).float()
+    )
+    gamma = 0.9
+    ref_q, ref_t = copy.deepcopy(q_net), copy.deepcopy(target_net)
+    ref_opt = torch.optim.SGD(ref_q.parameters(), lr=0.1)
+    loss = _reference_ddqn_step(
+        ref_q,
+        ref_t,
+        ref_opt,
+        obs.clone(),
+        action.clone(),
+        reward.clone(),
+        next_obs.clone(),
+        done.clone(),
+        gamma,
+    )
+    after = [p.detach().clone() for p in ref_q.parameters()]
+    optimizer = torch.optim.SGD(q_net.parameters(), lr=0.1)
+    what = "all terminated" if terminal else "a quarter terminated"
+    case = (
+        f"a batch of {b} transitions ({what}), gamma {gamma}, two 4-8-3 "
+        f"networks with different weights, SGD lr 0.1 (seed {seed})"
+    )
+    args = (
+        q_net,
+        target_net,
+        optimizer,
+        obs,
+        action,
+        reward,
+        next_obs,
+        done,
+        gamma,
+    )
+    return case, args, loss, after

@@ -39,19 +39,23 @@ pytestmark = pytest.mark.filterwarnings(
     "ignore:Traits should be given as instances:DeprecationWarning"
 )
 
-# assignment -> total points
+# assignment -> autograded points
 POINTS = {
-    "c51": 8,
-    "double_q": 7,
-    "dueling": 7,
-    "noisy": 8,
-    "nstep": 7,
-    "prioritized": 13,
-    "soft_pi": 11,
-    "tanh_log_prob": 7,
-    "td_target": 6,
-    "temperature": 5,
+    "c51": 11,
+    "ddqn_cartpole": 9,
+    "double_q": 10,
+    "dueling": 9,
+    "noisy": 11,
+    "nstep": 10,
+    "prioritized": 16,
+    "soft_pi": 14,
+    "tanh_log_prob": 10,
+    "td3": 12,
+    "td_target": 9,
+    "temperature": 8,
 }
+# assignment -> points of the written derivation, graded by hand
+MANUAL = {name: 3 for name in POINTS} | {"td3": 4, "ddqn_cartpole": 0}
 
 # A plausible bug: (assignment, [(solution text, bug text)], the tests
 # that target it and must fail, question/test). Every other test passes.
@@ -252,6 +256,144 @@ BUGS = {
         [("(log_pi + target_entropy).detach()", "(log_pi + target_entropy)")],
         ["temperature_loss/log_pi_is_detached"],
     ),
+    # the derivation parts
+    "td_target-truncated-return-off-by-one": (
+        "td_target",
+        [
+            (
+                "(1 - gamma**T) / (1 - gamma)  #",
+                "(1 - gamma**(T + 1)) / (1 - gamma)  #",
+            )
+        ],
+        ["closed_forms/truncated_return"],
+    ),
+    "td_target-self-loop-without-bootstrap": (
+        "td_target",
+        [("q_self_loop = r / (1 - gamma)", "q_self_loop = r")],
+        ["closed_forms/self_loop_value"],
+    ),
+    "double_q-variance-for-std": (
+        "double_q",
+        [("sigma / sp.sqrt(sp.pi)  #", "sigma**2 / sp.sqrt(sp.pi)  #")],
+        ["overestimation/single_estimator_bias"],
+    ),
+    "dueling-max-aggregation-is-mean": (
+        "dueling",
+        [("value_max = 3", "value_max = 2")],
+        ["identifiability/value_is_max_of_q"],
+    ),
+    "prioritized-weight-inverted": (
+        "prioritized",
+        [("(p2 / p1) ** beta", "(p1 / p2) ** beta")],
+        ["correction/normalised_weight"],
+    ),
+    "noisy-variance-without-abs-moment": (
+        "noisy",
+        [("2 * sigma**2 / sp.pi", "sigma**2")],
+        ["noise_statistics/weight_variance"],
+    ),
+    "c51-mass-split-reversed": (
+        "c51",
+        [("[0.0, 0.75, 0.25]", "[0.0, 0.25, 0.75]")],
+        [
+            "projection_by_hand/projection_keeps_the_mean",
+            "projection_by_hand/projection_values",
+        ],
+    ),
+    "nstep-modulus-of-one-step": (
+        "nstep",
+        [("modulus = gamma**n", "modulus = gamma")],
+        ["contraction/modulus", "contraction/modulus_limits"],
+    ),
+    "soft_pi-hard-max": (
+        "soft_pi",
+        [
+            (
+                "soft_value = alpha * sp.log(sp.exp(q1 / alpha) + "
+                "sp.exp(q2 / alpha))",
+                "soft_value = sp.Max(q1, q2)",
+            )
+        ],
+        [
+            "soft_value/log_sum_exp",
+            "soft_value/high_temperature_is_mean_plus_entropy",
+        ],
+    ),
+    "tanh-naive-log-det": (
+        "tanh_log_prob",
+        [
+            (
+                "2 * (sp.log(2) - u - sp.log(1 + sp.exp(-2 * u)))",
+                "sp.log(1 - sp.tanh(u) ** 2)",
+            )
+        ],
+        ["stable_log_det/finite_in_float64"],
+    ),
+    "temperature-gradient-sign": (
+        "temperature",
+        [("dJ_dalpha = -(log_pi + H_bar)", "dJ_dalpha = log_pi + H_bar")],
+        ["temperature_gradient/gradient"],
+    ),
+    # TD3
+    "td3-noise-not-clipped": (
+        "td3",
+        [
+            (
+                "noise = (noise_std * epsilon).clamp(-noise_clip, noise_clip)",
+                "noise = noise_std * epsilon",
+            )
+        ],
+        [
+            "smoothed_target_action/noise_is_clipped_before_adding",
+            "smoothed_target_action/random_batches",
+        ],
+    ),
+    "td3-max-of-critics": (
+        "td3",
+        [
+            (
+                "torch.minimum(next_q1, next_q2)",
+                "torch.maximum(next_q1, next_q2)",
+            )
+        ],
+        ["td3_target/hand_case", "td3_target/terminal_and_random"],
+    ),
+    "td3-update-every-step": (
+        "td3",
+        [("    if step % policy_delay != 0:\n        return False\n", "")],
+        ["delayed_polyak_update/delay"],
+    ),
+    "td3-clip-probability-one-sided": (
+        "td3",
+        [
+            (
+                "sp.erfc(c / (sigma * sp.sqrt(2)))  #",
+                "sp.erfc(c / (sigma * sp.sqrt(2))) / 2  #",
+            )
+        ],
+        ["smoothing_statistics/clip_probability"],
+    ),
+    # Double DQN with a dueling head, end to end: these run the graded
+    # CartPole loop in process
+    "ddqn-wrong-sign": (
+        "ddqn_cartpole",
+        [("    loss.backward()\n", "    (-loss).backward()\n")],
+        ["ddqn_update/one_gradient_step", "learns_cartpole/learns_cartpole"],
+    ),
+    "ddqn-no-target-network": (
+        "ddqn_cartpole",
+        [
+            (
+                "next_q = target_net(next_obs).gather(1, best)",
+                "next_q = q_net(next_obs).gather(1, best)",
+            )
+        ],
+        [
+            "ddqn_update/loss_value",
+            "ddqn_update/one_gradient_step",
+            "learns_cartpole/learns_cartpole",
+        ],
+    ),
 }
 
 # graded through otter run as well (a kernel each)
@@ -328,11 +470,25 @@ def test_build_writes_student_notebooks_and_autograders(built):
             for line in cell.split("# END SOLUTION")[0].splitlines()
             if line.strip()
         ]
+        # the one-line answers of the derivation parts
+        solution_lines += [
+            line.split("# SOLUTION")[0].strip()
+            for line in master.splitlines()
+            if line.rstrip().endswith("# SOLUTION")
+        ]
         assert solution_lines, name
         student = nbformat.read(b.student, as_version=4)
         code = "\n".join(c.source for c in student.cells)
         for line in solution_lines:
             assert line not in code, f"{name}: the student sees {line!r}"
+        # the model answers and rubrics of the written questions are in
+        # the instructor's copy only
+        solution = nbformat.read(b.solution, as_version=4)
+        answers = "\n".join(c.source for c in solution.cells)
+        assert b.manual_points == MANUAL[name], name
+        for marker in ("**Model answer.**", "**Rubric ("):
+            assert (marker in answers) == bool(MANUAL[name]), name
+            assert marker not in code, f"{name}: the student sees {marker}"
         # the student's copy holds the public tests only; the zip all
         public = student.metadata["otter"]["tests"]
         with zipfile.ZipFile(b.autograder) as z:
@@ -351,6 +507,7 @@ def test_build_writes_student_notebooks_and_autograders(built):
         ).read_text()
     )
     assert {k: v["points"] for k, v in manifest.items()} == POINTS
+    assert {k: v["manual_points"] for k, v in manifest.items()} == MANUAL
 
 
 def test_build_rejects_a_broken_master_and_keeps_the_last_build(
@@ -387,6 +544,12 @@ def test_reference_solutions_score_full_marks(built):
         assert report.status == "graded", assign.format_report(report)
         assert report.total == report.possible == POINTS[report.assignment]
         assert report.notes == [], report.notes
+        # the written derivation is listed, for the grader, not scored
+        assert report.manual_points == MANUAL[report.assignment]
+        manual = [r for r in report.rows if r.manual]
+        assert [r.earned for r in manual] == [0.0] * len(manual)
+        if manual:
+            assert "by hand (rubric)" in assign.format_report(report)
 
 
 def test_unmodified_student_notebooks_score_zero(built):
@@ -395,9 +558,14 @@ def test_unmodified_student_notebooks_score_zero(built):
         assert report.status == "graded", assign.format_report(report)
         assert report.possible == POINTS[report.assignment]
         assert report.total == 0, assign.format_report(report)
-        # the stub returns None, and every test says so
+        # every autograded test fails with a message about the stub (a
+        # function returning None, an answer left as `...`, a network
+        # without its layers), not with a grader error
         for row in report.rows:
-            assert "None" in row.message, (report.assignment, row)
+            if row.manual:
+                continue
+            assert row.message, (report.assignment, row)
+            assert not row.message.startswith("not run"), row
 
 
 def test_planted_bugs_through_otter_run(built, tmp_path):
@@ -470,9 +638,11 @@ def test_broken_submissions_get_a_clear_report(built, tmp_path, capsys):
         "other_kernel.ipynb",
         "raises.ipynb",
     ]
-    assert rows.pop("other_kernel.ipynb")["total"] == "6"
+    td = str(POINTS["td_target"])
+    assert rows.pop("other_kernel.ipynb")["total"] == td
     for row in rows.values():
-        assert row["total"] == "0" and row["possible"] == "6"
+        assert row["total"] == "0" and row["possible"] == td
+        assert row["manual_points"] == str(MANUAL["td_target"])
     assert rows["raises.ipynb"]["status"] == "graded"
     assert "raised ValueError (line 4: `raise ValueError(" in out
     assert rows["loops.ipynb"]["status"] == "graded"
@@ -519,7 +689,7 @@ def test_a_hanging_grading_is_stopped_and_its_kernel_killed(
         done.set()
         watcher.join()
     assert report.status == "timeout"
-    assert report.total == 0 and report.possible == 6
+    assert report.total == 0 and report.possible == POINTS["td_target"]
     assert "was stopped" in report.notes[0]
     assert all("grading stopped after 15 s" in r.message for r in report.rows)
     assert len(seen) >= 2  # the grading process and its kernel
@@ -578,6 +748,8 @@ def test_cli_reports_user_errors_with_status_2(tmp_path, capsys):
     out = capsys.readouterr().out
     for name, points in POINTS.items():
         assert f"{name:<16} {points:>5g} points" in out
+        if MANUAL[name]:
+            assert f"{points:>5g} points + {MANUAL[name]:g} by hand" in out
 
 
 # ------------------------------------------------ helpers used by the tests
@@ -646,3 +818,189 @@ def test_expect_close_says_what_differs():
             assign.expect_close(got, want, "c")
     with pytest.raises(AssertionError, match="c: the result has shape"):
         assign.expect_shape(torch.zeros(2), (3,), "c")
+
+
+# ------------------------------------- the end-to-end learning threshold
+
+
+def _namespace(notebook: Path) -> dict:
+    """The names a (trusted) notebook defines: its code cells run here,
+    without the otter cells."""
+    env: dict = {"__name__": "__main__"}
+    nb = nbformat.read(notebook, as_version=4)
+    for cell in nb.cells:
+        if cell.cell_type != "code" or "otter" in cell.source:
+            continue
+        if "grader." in cell.source:
+            continue
+        exec(compile(cell.source, str(notebook), "exec"), env)
+    return env
+
+
+def test_learning_threshold_is_robust(built, tmp_path):
+    """The graded CartPole run: the reference passes on three seeds (0 is
+    the graded one) well inside the budget, and the planted bugs, which
+    the table above fails on the graded seed, fail on another seed too."""
+    from rlteach.coursework import CARTPOLE_DQN, train_cartpole_dqn
+
+    b = built["ddqn_cartpole"]
+    ref = _namespace(b.solution)
+    for seed in (0, 1, 2):
+        result = train_cartpole_dqn(
+            ref["DuelingQNet"], ref["ddqn_update"], seed=seed, **CARTPOLE_DQN
+        )
+        assert result.passed, result
+        assert result.steps <= 0.75 * CARTPOLE_DQN["total_steps"], result
+    for label in ("ddqn-wrong-sign", "ddqn-no-target-network"):
+        path = _plant(b, BUGS[label][1], tmp_path / f"{label}.ipynb")
+        bug = _namespace(path)
+        result = train_cartpole_dqn(
+            bug["DuelingQNet"], bug["ddqn_update"], seed=1, **CARTPOLE_DQN
+        )
+        assert not result.passed, (label, result)
+        assert result.steps == CARTPOLE_DQN["total_steps"]
+        assert result.best_return < CARTPOLE_DQN["threshold"] / 2, result
+
+
+def test_graded_run_reports_failures(built):
+    """A submission whose pieces raise gets a message naming the error."""
+    from rlteach.coursework import grade_cartpole_run
+
+    ref = _namespace(built["ddqn_cartpole"].solution)
+
+    def broken(*args):
+        raise ValueError("not written yet")
+
+    ok, message = grade_cartpole_run(ref["DuelingQNet"], broken, seed=0)
+    assert not ok
+    assert "seed 0: training raised ValueError" in message
+    assert "not written yet" in message
+
+
+# ----------------------------------------------------------- Gradescope
+
+
+def test_gradescope_zip_is_built_offline(tmp_path, monkeypatch):
+    import socket
+
+    def no_network(*args, **kwargs):
+        raise AssertionError("the Gradescope build used the network")
+
+    monkeypatch.setattr(socket.socket, "connect", no_network)
+    monkeypatch.setattr(socket, "create_connection", no_network)
+    out = tmp_path / "dist"
+    status = assign.main(["build", "td3", "--out", str(out), "--gradescope"])
+    assert status == 0
+    zip_path = out / "td3" / "autograder" / "td3-gradescope.zip"
+    with zipfile.ZipFile(zip_path) as z:
+        names = set(z.namelist())
+        # otter's autograder: its scripts, config and every test
+        for member in ("run_autograder", "setup.sh", "otter_config.json"):
+            assert member in names
+        with zipfile.ZipFile(out / "td3/autograder/td3-autograder.zip") as a:
+            tests = {m for m in a.namelist() if m.startswith("tests/")}
+        assert tests and tests <= names
+        assert json.loads(z.read(assign.MANUAL_MEMBER)) == {"derivation": 4}
+        # the requirements: the exact pins and the library's sources
+        reqs = z.read("requirements.txt").decode().splitlines()
+        env = z.read("environment.yml").decode()
+        import tomllib
+
+        project = tomllib.loads(
+            (Path(assign.__file__).parents[1] / "pyproject.toml").read_text()
+        )["project"]
+        for pin in project["dependencies"] + ["sympy==1.14.0"]:
+            assert pin in reqs and pin in env, pin
+        assert "torch==2.13.0" in reqs
+        assert f"--extra-index-url {assign.TORCH_CPU_INDEX}" in reqs
+        assert "/autograder/source/rlteach-src" in reqs
+        assert "otter-grader[grading,plugins]==7.0.0" in env
+        for member in (
+            "rlteach-src/pyproject.toml",
+            "rlteach-src/README.md",
+            "rlteach-src/rlteach/assign.py",
+            "rlteach-src/rlteach/coursework.py",
+            "rlteach-src/rlteach/targets.py",
+        ):
+            assert member in names, member
+        assert not [n for n in names if "__pycache__" in n]
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["td3"]["gradescope"] == "td3/autograder/td3-gradescope.zip"
+
+
+# -------------------------------------------- the sympy checks, the capstone
+
+
+def test_expect_expression_and_limit():
+    import sympy as sp
+
+    r, gamma = sp.symbols("r gamma", positive=True)
+    symbols = {"r": r, "gamma": gamma}
+    points = [{"r": 1.0, "gamma": 0.9}]
+    want = r / (1 - gamma)
+    # equal in any form, or as a string
+    for got in (want, r * (1 - gamma) ** -1, "r/(1-gamma)", -r / (gamma - 1)):
+        assign.expect_expression(
+            got, want, "c", symbols=symbols, points=points
+        )
+    with pytest.raises(
+        AssertionError, match="c: .* is wrong: at r=1, gamma=0.9"
+    ):
+        assign.expect_expression(
+            r / (1 + gamma), want, "c", symbols=symbols, points=points
+        )
+    with pytest.raises(AssertionError) as info:
+        assign.expect_expression(r, want, "c", symbols=symbols, points=points)
+    assert "gamma)" not in str(info.value)  # never the expected formula
+    with pytest.raises(AssertionError, match="uses x; use only gamma, r"):
+        assign.expect_expression(
+            sp.Symbol("x"), want, "c", symbols=symbols, points=points
+        )
+    for stub in (None, ...):
+        with pytest.raises(AssertionError, match="still the `...` stub"):
+            assign.expect_expression(
+                stub, want, "c", symbols=symbols, points=points
+            )
+    with pytest.raises(AssertionError, match="not a formula sympy can read"):
+        assign.expect_expression(
+            "r / (", want, "c", symbols=symbols, points=points
+        )
+    T = sp.Symbol("T", positive=True)
+    g = (1 - sp.Rational(1, 2) ** T) * 2
+    assign.expect_limit(g, "T", sp.oo, 2, "c", symbols={"T": T})
+    with pytest.raises(AssertionError, match="tends to 2, which is not"):
+        assign.expect_limit(g, "T", sp.oo, 1, "c", symbols={"T": T})
+
+
+def test_capstone_commands_are_valid(monkeypatch):
+    """Every `rlteach train` command of the capstone parses into the
+    config it says, with its seed and budget."""
+    import re
+    import shlex
+
+    from rlteach import cli
+    from rlteach.agents import dqn, sac
+
+    text = (assign.assignments_dir() / "capstone.md").read_text()
+    commands = re.findall(r"^rlteach train .*$", text, re.M)
+    assert len(commands) == 9
+    seen = []
+
+    class Parsed(Exception):
+        pass
+
+    def capture(cfg, resume=False):
+        seen.append(cfg)
+        raise Parsed
+
+    monkeypatch.setattr(dqn, "train", capture)
+    monkeypatch.setattr(sac, "train", capture)
+    for command in commands:
+        argv = shlex.split(command)[1:]
+        with pytest.raises(Parsed):
+            cli.main(argv)
+        cfg = seen[-1]
+        assert cfg.seed == 0
+        assert f"--total-steps {cfg.total_steps}" in command
+        assert cfg.run_dir.startswith("runs/capstone/")
+    assert len({c.run_dir for c in seen}) == len(commands)
