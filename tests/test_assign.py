@@ -478,7 +478,11 @@ def test_build_writes_student_notebooks_and_autograders(built):
         ]
         assert solution_lines, name
         student = nbformat.read(b.student, as_version=4)
-        code = "\n".join(c.source for c in student.cells)
+        # the prompt may name a call the solution makes; its code may not
+        code = "\n".join(
+            c.source for c in student.cells if c.cell_type == "code"
+        )
+        everything = "\n".join(c.source for c in student.cells)
         for line in solution_lines:
             assert line not in code, f"{name}: the student sees {line!r}"
         # the model answers and rubrics of the written questions are in
@@ -488,7 +492,7 @@ def test_build_writes_student_notebooks_and_autograders(built):
         assert b.manual_points == MANUAL[name], name
         for marker in ("**Model answer.**", "**Rubric ("):
             assert (marker in answers) == bool(MANUAL[name]), name
-            assert marker not in code, f"{name}: the student sees {marker}"
+            assert marker not in everything, f"{name}: shows {marker}"
         # the student's copy holds the public tests only; the zip all
         public = student.metadata["otter"]["tests"]
         with zipfile.ZipFile(b.autograder) as z:
