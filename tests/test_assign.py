@@ -644,8 +644,12 @@ def test_broken_submissions_get_a_clear_report(built, tmp_path, capsys):
     ]
     td = str(POINTS["td_target"])
     assert rows.pop("other_kernel.ipynb")["total"] == td
-    for row in rows.values():
-        assert row["total"] == "0" and row["possible"] == td
+    # the derivation part does not call td_target: it still scores, except
+    # in the notebook whose kernel died
+    closed_forms = str(POINTS["td_target"] - 6)
+    for file_name, row in rows.items():
+        want = "0" if file_name == "dies.ipynb" else closed_forms
+        assert row["total"] == want and row["possible"] == td, row
         assert row["manual_points"] == str(MANUAL["td_target"])
     assert rows["raises.ipynb"]["status"] == "graded"
     assert "raised ValueError (line 4: `raise ValueError(" in out
@@ -695,7 +699,11 @@ def test_a_hanging_grading_is_stopped_and_its_kernel_killed(
     assert report.status == "timeout"
     assert report.total == 0 and report.possible == POINTS["td_target"]
     assert "was stopped" in report.notes[0]
-    assert all("grading stopped after 15 s" in r.message for r in report.rows)
+    assert all(
+        "grading stopped after 15 s" in r.message
+        for r in report.rows
+        if not r.manual
+    )
     assert len(seen) >= 2  # the grading process and its kernel
     time.sleep(1.0)
     alive = []
