@@ -995,14 +995,15 @@ def test_capstone_commands_are_valid(monkeypatch):
 
     text = (assign.assignments_dir() / "capstone.md").read_text()
     commands = re.findall(r"^rlteach train .*$", text, re.M)
-    assert len(commands) == 9
-    seen = []
+    assert len(commands) == 10
+    seen, seed_lists = [], []
 
     class Parsed(Exception):
         pass
 
-    def capture(cfg, resume=False):
+    def capture(cfg, resume=False, overwrite=False, seeds=None):
         seen.append(cfg)
+        seed_lists.append(seeds)
         raise Parsed
 
     monkeypatch.setattr(dqn, "train", capture)
@@ -1016,3 +1017,5 @@ def test_capstone_commands_are_valid(monkeypatch):
         assert f"--total-steps {cfg.total_steps}" in command
         assert cfg.run_dir.startswith("runs/capstone/")
     assert len({c.run_dir for c in seen}) == len(commands)
+    # one command trains five seeds in one process
+    assert [s for s in seed_lists if s] == [[0, 1, 2, 3, 4]]
