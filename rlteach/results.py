@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import functools
 import json
 import math
 import os
@@ -285,10 +286,15 @@ def aggregate(rows: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
     return out
 
 
-def configuration_table(rows: list[dict[str, Any]]) -> str:
+def configuration_table(
+    rows: list[dict[str, Any]], only: Sequence[str] | None = None
+) -> str:
     """Markdown: each configuration's final return over seeds, beside
-    the published numbers for its algorithm and task."""
+    the published numbers for its algorithm and task (``only``: these
+    configurations)."""
     groups = aggregate(rows)
+    if only is not None:
+        groups = {k: v for k, v in groups.items() if k in only}
     if not groups:
         return "No configuration has a complete run yet."
     lines = [
@@ -307,6 +313,79 @@ def configuration_table(rows: list[dict[str, Any]]) -> str:
             f"{g['iqm']:,.1f} | {published} |"
         )
     return "\n".join(lines)
+
+
+@functools.cache
+def _sweep_entries() -> dict[str, tuple[str, list]]:
+    """entry name -> (sweep file name, its runs), over experiments/."""
+    from rlteach import sweep
+
+    entries: dict[str, tuple[str, list]] = {}
+    for path in sorted((_repo_root() / "experiments").glob("seed_*.toml")):
+        for spec in sweep.load_sweep(path):
+            entries.setdefault(spec.entry, (path.name, []))[1].append(spec)
+    return entries
+
+
+def sweep_entry(entry: str) -> tuple[str, list]:
+    """The sweep file and the runs (one per seed) of a sweep ``entry``.
+
+    The chapters read full-scale runs by entry name through this, so a
+    chapter cannot name a run that no sweep file makes."""
+    entries = _sweep_entries()
+    require(
+        entry in entries,
+        f"no sweep entry {entry!r} in experiments/seed_*.toml; the "
+        "book's full-scale runs are the sweep files' entries",
+    )
+    return entries[entry]
+
+
+def full_scale(entry: str, what: str = "") -> list[Path]:
+    """The complete runs of sweep ``entry`` in ``results/``, by seed.
+
+    When none is there, says so (:func:`rlteach.book.pending`) with the
+    command that makes them and their estimated cost, and returns ``[]``.
+    """
+    from rlteach import book, sweep
+
+    file, specs = sweep_entry(entry)
+    folders = [book.results_path(spec.name) for spec in specs]
+    done = [
+        f
+        for f in folders
+        if (f / "log.csv").is_file()
+        and (f / "checkpoints" / "final.pt").is_file()
+    ]
+    if not done:
+        cost = sweep.estimate(specs[0], results_root())
+        seeds = ", ".join(str(s.seed) for s in specs)
+        book.pending(
+            f"rlteach sweep experiments/{file} --only entry={entry}",
+            f"{what or entry} ({specs[0].budget:,} steps, seeds {seeds}; "
+            f"about {cost.cpu_hours:.1f} CPU-hours and "
+            f"{cost.memory_gb:.1f} GB per seed)",
+        )
+    return done
+
+
+def budget_title(env_id: str, runs_by_label: dict[str, list]) -> str:
+    """``"Hopper-v5, 1,000,000 steps, 1-3 seeds"`` from the runs' configs:
+    the budget and the number of seeds a full-scale figure shows."""
+    budgets, counts = set(), []
+    for runs in runs_by_label.values():
+        counts.append(len(runs))
+        for run in runs:
+            config = json.loads((Path(run) / "config.json").read_text())
+            budgets.add(int(config["total_steps"]))
+    steps = " / ".join(f"{b:,}" for b in sorted(budgets))
+    lo, hi = min(counts), max(counts)
+    seeds = (
+        f"{lo} seed{'s' if lo != 1 else ''}"
+        if lo == hi
+        else (f"{lo}-{hi} seeds")
+    )
+    return f"{env_id}, {steps} steps, {seeds}"
 
 
 def pending_table(root: Path | None = None) -> str:

@@ -140,3 +140,44 @@ def test_configuration_table_groups_seeds_and_cites_references():
     table = results.configuration_table(rows)
     assert "| 3 | 200.0 [" in table and "3,620" in table
     assert "No configuration" in results.configuration_table(rows[3:])
+
+
+def test_full_scale_reads_sweep_entries_only(monkeypatch, tmp_path):
+    from rlteach import book
+
+    with pytest.raises(RLTeachError, match="no sweep entry"):
+        results.full_scale("sac-hopper-nonexistent")
+    said = []
+    monkeypatch.setattr(book, "pending", lambda cmd, what: said.append(cmd))
+    monkeypatch.setattr(
+        book, "results_path", lambda *parts, **_: tmp_path.joinpath(*parts)
+    )
+    assert results.full_scale("sac-hopper-auto") == []
+    assert said == [
+        "rlteach sweep experiments/seed_sac.toml --only entry=sac-hopper-auto"
+    ]
+    # a complete seed folder is returned, a partial one is not
+    for seed, final in ((0, True), (1, False)):
+        folder = tmp_path / f"sac-hopper-auto-s{seed}"
+        (folder / "checkpoints").mkdir(parents=True)
+        (folder / "log.csv").write_text("step\n")
+        if final:
+            (folder / "checkpoints" / "final.pt").write_bytes(b"")
+    assert results.full_scale("sac-hopper-auto") == [
+        tmp_path / "sac-hopper-auto-s0"
+    ]
+    assert len(said) == 1
+
+
+def test_budget_title_states_steps_and_seeds(tmp_path):
+    runs = []
+    for seed, steps in ((0, 1000), (1, 1000)):
+        folder = tmp_path / f"r{seed}"
+        folder.mkdir()
+        (folder / "config.json").write_text(json.dumps({"total_steps": steps}))
+        runs.append(folder)
+    title = results.budget_title("Hopper-v5", {"a": runs, "b": runs[:1]})
+    assert title == "Hopper-v5, 1,000 steps, 1-2 seeds"
+    assert (
+        results.budget_title("X", {"a": runs[:1]}) == "X, 1,000 steps, 1 seed"
+    )

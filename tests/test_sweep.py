@@ -87,6 +87,7 @@ def chapter_run_names(tmp_path: Path) -> dict[str, set[str]]:
     plotting replaced by mocks.
     """
     import rlteach.book
+    from rlteach import results
     from rlteach.agents import ddpg, dqn, sac
 
     found: dict[str, set[str]] = {}
@@ -116,6 +117,7 @@ def chapter_run_names(tmp_path: Path) -> dict[str, set[str]]:
                     ns[name] = time.perf_counter()
             ns.update(
                 book=stub_book,
+                results=results,
                 results_path=results_path,
                 pending=stub_book.pending,
                 dqn=dqn,
