@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -84,8 +85,11 @@ def test_repo_path_is_relative():
     assert common.repo_path(common.REPO / "results" / "x.json") == (
         "results/x.json"
     )
-    assert common.repo_path("/tmp/x.json").endswith("tmp/x.json")
-    assert not common.repo_path("/tmp/x.json").startswith("/")
+    # outside the repository: a relative path that still leads there,
+    # wherever the repository is checked out
+    outside = common.repo_path("/tmp/x.json")
+    assert not outside.startswith("/")
+    assert (common.REPO / outside).resolve() == Path("/tmp/x.json").resolve()
 
 
 def test_select_and_errors():
