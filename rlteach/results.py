@@ -497,7 +497,7 @@ def publish(
         "commit": commit if commit is not None else git_commit(),
         "started": _iso(started),
         "finished": _iso(finished),
-        "wall_seconds": round(wall, 1),
+        "wall_seconds": round(wall, 3),
         "wall_time_note": "from config.json written at the start to "
         "final.pt written at the end",
         "steps": int(ckpt.get("step", config["total_steps"])),
