@@ -797,6 +797,24 @@ def run_paths(result: SeedRuns) -> list[Path]:
     return [r.run_dir for r in result.records]
 
 
+def _builder(agent_cls: type, name: Callable[[Any], str]):
+    """``build(cfg_k)`` of :func:`train_seeds` for an off-policy agent
+    class: its env pair and the agent under ``torch.manual_seed``."""
+    from rlteach.agents import sac
+
+    def build(cfg_k):
+        env, eval_env = sac.make_env_pair(cfg_k, name(cfg_k))
+        space = env.action_space
+        torch.manual_seed(cfg_k.seed)
+        agent = agent_cls(
+            cfg_k, env.observation_space.shape[0], space.shape[0],
+            space.low, space.high,
+        )  # fmt: skip
+        return agent, env, eval_env
+
+    return build
+
+
 def train_sac_seeds(
     cfg: Any,
     seeds: Sequence[int],
@@ -807,16 +825,7 @@ def train_sac_seeds(
     """SAC for ``seeds`` in one process (``sac.train(cfg, seeds=...)``)."""
     from rlteach.agents import sac
 
-    def build(cfg_k):
-        env, eval_env = sac.make_env_pair(cfg_k, "SAC")
-        space = env.action_space
-        torch.manual_seed(cfg_k.seed)
-        agent = sac.SACAgent(
-            cfg_k, env.observation_space.shape[0], space.shape[0],
-            space.low, space.high,
-        )  # fmt: skip
-        return agent, env, eval_env
-
+    build = _builder(sac.SACAgent, lambda c: "SAC")
     return train_seeds(
         cfg, seeds, build, sac.make_replay, BatchedSAC,
         lambda c: sac.ALGO, sac.BASE_LOG_FIELDS, resume, stop_at, overwrite,
@@ -834,16 +843,7 @@ def train_ddpg_seeds(
     (``ddpg.train(cfg, seeds=...)``)."""
     from rlteach.agents import ddpg, sac
 
-    def build(cfg_k):
-        env, eval_env = sac.make_env_pair(cfg_k, cfg_k.algo.upper())
-        space = env.action_space
-        torch.manual_seed(cfg_k.seed)
-        agent = ddpg.DDPGAgent(
-            cfg_k, env.observation_space.shape[0], space.shape[0],
-            space.low, space.high,
-        )  # fmt: skip
-        return agent, env, eval_env
-
+    build = _builder(ddpg.DDPGAgent, lambda c: c.algo.upper())
     return train_seeds(
         cfg, seeds, build, sac.make_replay, BatchedDDPG,
         lambda c: c.algo, sac.BASE_LOG_FIELDS, resume, stop_at, overwrite,
