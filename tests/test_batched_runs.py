@@ -103,6 +103,26 @@ def test_killed_and_resumed_batched_run_is_bitwise_the_same(tmp_path, algo):
         assert_states_equal(a, b)
 
 
+def test_batched_resume_ignores_what_does_not_change_the_run(tmp_path):
+    """The folder's spelling, the checkpoint interval and a raised budget
+    may differ on resume; a
+    setting that changes the run is refused, naming the field, as a
+    single-seed resume does."""
+    train = sac.train
+    train(tiny_sac(tmp_path, "r"), seeds=[0, 1], stop_at=100)
+    with pytest.raises(Exception) as info:
+        train(tiny_sac(tmp_path, "r", batch_size=8), seeds=[0, 1],
+              resume=True)  # fmt: skip
+    message = str(info.value)
+    assert "batch_size (16 in the checkpoint, 8 now)" in message
+    respelled = tiny_sac(tmp_path, "./r", checkpoint_every=500,
+                         total_steps=300)  # fmt: skip
+    resumed = train(respelled, seeds=[0, 1], resume=True)
+    assert [r.steps for r in resumed] == [300, 300]
+    whole = train(tiny_sac(tmp_path, "whole", total_steps=300), seeds=[0, 1])
+    assert run_logs_without_speed(resumed) == run_logs_without_speed(whole)
+
+
 def run_logs_without_speed(result):
     out = []
     for r in result:

@@ -40,10 +40,11 @@ from rlteach.training.batched import (
     clip_grad_norms,
     finite_rows,
     optimizer_slice,
+    resume_lanes,
     seedwise,
     stack_batches,
 )
-from rlteach.training.checkpoint import load_checkpoint, save_checkpoint
+from rlteach.training.checkpoint import save_checkpoint
 from rlteach.training.evaluate import evaluate_episodes
 from rlteach.training.progress import progress_bar
 from rlteach.training.run import (
@@ -52,7 +53,6 @@ from rlteach.training.run import (
     RunRecord,
     config_to_dict,
     episode_seed,
-    truncate_log,
 )
 from rlteach.training.seeding import seed_streams
 
@@ -327,42 +327,14 @@ def train_dqn_seeds(
 
 
 def _resume(lanes: list[_Lane], streams: Streams) -> tuple[int, dict]:
-    steps, pending = set(), {}
-    for lane in lanes:
-        path = lane.run.last_checkpoint
-        ckpt = load_checkpoint(path, expected_algo="dqn")
-        if ckpt["config"] != config_to_dict(lane.cfg):
-            raise RLTeachError(
-                f"{path} was written with a different config; resume "
-                "with the same settings and seeds"
-            )
-        require(
-            "episode_actions" in ckpt,
-            f"{path} was written by a single-seed run; resume it without "
-            "--seeds",
-        )
-        lane.agent.load_state_dict(ckpt["agent"], path)
-        if "replay" in ckpt:
-            lane.replay.load_state_dict(ckpt["replay"])
-        streams.states[lane.k] = ckpt["rng"]["torch"]
-        steps.add(int(ckpt["step"]))
-        lane.episode = int(ckpt["episode"])
-        lane.eval_steps = list(ckpt["eval_steps"])
-        lane.eval_means = list(ckpt["eval_means"])
-        lane.finished = bool(ckpt.get("finished", False))
+    step, ckpts = resume_lanes(lanes, "dqn", streams)
+    pending = {}
+    for lane, ckpt in zip(lanes, ckpts, strict=True):
         pending[lane.k] = ckpt["episode_actions"].tolist()
         sums = ckpt["metric_sums"]
         lane.metrics.loss.copy_(sums[0])
         lane.metrics.q.copy_(sums[1])
         lane.metrics.n = int(ckpt["n_updates"])
-    require(
-        len(steps) == 1,
-        f"the seeds' checkpoints are at different steps {sorted(steps)}; "
-        "they were not written by one batched run",
-    )
-    step = steps.pop()
-    for lane in lanes:
-        truncate_log(lane.run.log_path, step)
     return step, pending
 
 

@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 from rlteach import losses, targets
-from rlteach.errors import RLTeachError, require
+from rlteach.errors import require
 from rlteach.training.batched import (
     Stacked,
     StackedTargets,
@@ -42,9 +42,10 @@ from rlteach.training.batched import (
     finite_rows,
     load_optimizer_slices,
     optimizer_slice,
+    resume_lanes,
     stack_batches,
 )
-from rlteach.training.checkpoint import load_checkpoint, save_checkpoint
+from rlteach.training.checkpoint import save_checkpoint
 from rlteach.training.evaluate import evaluate_episodes
 from rlteach.training.progress import progress_bar
 from rlteach.training.run import (
@@ -53,7 +54,6 @@ from rlteach.training.run import (
     RunRecord,
     config_to_dict,
     episode_seed,
-    truncate_log,
 )
 from rlteach.training.seeding import seed_streams
 
@@ -566,40 +566,12 @@ def train_seeds(
 
 
 def _resume(lanes: list[_Lane], streams: Streams) -> tuple[int, dict]:
-    steps, pending = set(), {}
-    for lane in lanes:
-        path = lane.run.last_checkpoint
-        ckpt = load_checkpoint(path, expected_algo=lane.algo)
-        if ckpt["config"] != config_to_dict(lane.cfg):
-            raise RLTeachError(
-                f"{path} was written with a different config; resume "
-                "with the same settings and seeds"
-            )
-        require(
-            "episode_actions" in ckpt,
-            f"{path} was written by a single-seed run; resume it without "
-            "--seeds",
-        )
-        lane.agent.load_state_dict(ckpt["agent"], path)
-        if "replay" in ckpt:
-            lane.replay.load_state_dict(ckpt["replay"])
-        streams.states[lane.k] = ckpt["rng"]["torch"]
-        steps.add(int(ckpt["step"]))
-        lane.episode = int(ckpt["episode"])
-        lane.eval_steps = list(ckpt["eval_steps"])
-        lane.eval_means = list(ckpt["eval_means"])
-        lane.finished = bool(ckpt.get("finished", False))
+    step, ckpts = resume_lanes(lanes, lanes[0].algo, streams)
+    pending = {}
+    for lane, ckpt in zip(lanes, ckpts, strict=True):
         pending[lane.k] = list(ckpt["episode_actions"].numpy())
         lane.metric_sum.copy_(ckpt["metric_sum"])
         lane.n_updates = int(ckpt["n_updates"])
-    require(
-        len(steps) == 1,
-        f"the seeds' checkpoints are at different steps {sorted(steps)}; "
-        "they were not written by one batched run",
-    )
-    step = steps.pop()
-    for lane in lanes:
-        truncate_log(lane.run.log_path, step)
     return step, pending
 
 

@@ -19,6 +19,8 @@ its own seed, exactly as a single-seed run builds it; then
   the global generator would have in that seed's own run, swapped in
   around every draw of that seed.
 - :func:`finite_rows` is the per-seed check that stops a diverged seed.
+- :func:`resume_lanes` reads every seed's last checkpoint back into its
+  lane, for all the batched learners.
 """
 
 from __future__ import annotations
@@ -34,6 +36,12 @@ from torch import Tensor, nn
 from torch.utils._pytree import tree_flatten, tree_unflatten
 
 from rlteach.errors import RLTeachError, require
+from rlteach.training.checkpoint import load_checkpoint
+from rlteach.training.run import (
+    check_resume_config,
+    config_to_dict,
+    truncate_log,
+)
 
 
 class Stacked:
@@ -258,6 +266,62 @@ def finite_rows(metrics: Tensor) -> list[bool]:
     a batched run (a single place, to share with a run-wide guard).
     """
     return torch.isfinite(metrics).all(dim=1).tolist()
+
+
+def resume_lanes(
+    lanes: Sequence[Any], algo: str, streams: Streams
+) -> tuple[int, list[dict]]:
+    """Load each seed's last checkpoint into its lane and cut its log back
+    to the checkpoint's step.
+
+    A lane is one seed of a batched run (``k``, ``cfg``, ``run``,
+    ``agent``, ``replay``, and the episode and evaluation counters). What
+    every batched learner saves is restored here: the agent, the replay
+    when it was saved, the seed's torch stream, the episode number, the
+    evaluation history and whether the seed has finished. The
+    checkpoints are returned, one per lane, for what is the learner's own
+    (its running metric sums, its episode's actions). The config check is
+    the single-seed one (:func:`check_resume_config`): paths, progress and
+    threads may differ, ``total_steps`` may grow, and each differing field
+    that changes the run is named.
+
+    Returns
+    -------
+    (int, list of dict)
+        The step all the seeds' checkpoints were written at, and the
+        checkpoints.
+    """
+    steps, ckpts = set(), []
+    for lane in lanes:
+        path = lane.run.last_checkpoint
+        ckpt = load_checkpoint(path, expected_algo=algo)
+        require(
+            "episode_actions" in ckpt,
+            f"{path} was written by a single-seed run; resume it without "
+            "--seeds",
+        )
+        check_resume_config(
+            ckpt["config"], config_to_dict(lane.cfg), path, int(ckpt["step"])
+        )
+        lane.agent.load_state_dict(ckpt["agent"], path)
+        if "replay" in ckpt:
+            lane.replay.load_state_dict(ckpt["replay"])
+        streams.states[lane.k] = ckpt["rng"]["torch"]
+        steps.add(int(ckpt["step"]))
+        lane.episode = int(ckpt["episode"])
+        lane.eval_steps = list(ckpt["eval_steps"])
+        lane.eval_means = list(ckpt["eval_means"])
+        lane.finished = bool(ckpt.get("finished", False))
+        ckpts.append(ckpt)
+    require(
+        len(steps) == 1,
+        f"the seeds' checkpoints are at different steps {sorted(steps)}; "
+        "they were not written by one batched run",
+    )
+    step = steps.pop()
+    for lane in lanes:
+        truncate_log(lane.run.log_path, step)
+    return step, ckpts
 
 
 _RANGE = re.compile(r"^(\d+)-(\d+)$")
