@@ -160,6 +160,11 @@ def test_a_diverged_seed_stops_and_the_others_go_on(tmp_path, monkeypatch):
         assert losses and np.all(np.isfinite(losses))
     message = result.message()
     assert f"seed 5 (step {stopped})" in message
+    # the single-seed divergence message: the step, the quantity, the cause
+    why = result.reasons[5]
+    assert f"training diverged at step {stopped}" in why
+    assert "critic loss" in why and "learning rate" in why
+    assert list(result.reasons) == [5] and why in message
 
 
 def test_cli_trains_two_seeds_then_eval_and_plot_read_them(tmp_path, capsys):
@@ -231,6 +236,39 @@ def test_dqn_rainbow_seeds_resume_bitwise(tmp_path):
     assert not torch.equal(
         next(a.q_net.parameters()), next(b.q_net.parameters())
     )
+
+
+def test_dqn_a_diverged_seed_stops_with_the_single_seed_message(
+    tmp_path, monkeypatch
+):
+    """Seed index 0's Q-network turns non-finite at its 30th update: that
+    seed stops, named with the quantity; the other runs to the end."""
+    from rlteach.agents import batched_dqn
+
+    class Poison(batched_dqn.BatchedDQN):
+        calls = 0
+
+        def update(self, batches):
+            Poison.calls += 1
+            if Poison.calls == 30:
+                with torch.no_grad():
+                    for p in self.agents[0].q_net.parameters():
+                        p.fill_(np.inf)
+            return super().update(batches)
+
+    monkeypatch.setattr(batched_dqn, "BatchedDQN", Poison)
+    from rlteach.agents import dqn
+
+    result = dqn.train(tiny_dqn(tmp_path), seeds=[3, 4])
+    assert list(result.diverged) == [3]
+    stopped = result.diverged[3]
+    assert 60 < stopped < 300
+    assert result[0].steps == stopped and result[1].steps == 300
+    why = result.reasons[3]
+    assert f"training diverged at step {stopped}" in why
+    assert "Q-network loss" in why or "the Q is" in why
+    assert not (result[0].run_dir / "checkpoints/final.pt").exists()
+    assert (result[1].run_dir / "checkpoints/final.pt").exists()
 
 
 def test_cli_dqn_seeds_range(tmp_path, capsys):

@@ -38,13 +38,14 @@ from rlteach.training.batched import (
     call,
     check_seeds,
     clip_grad_norms,
-    finite_rows,
     optimizer_slice,
     resume_lanes,
     seedwise,
     stack_batches,
+    stop_diverged,
 )
 from rlteach.training.checkpoint import save_checkpoint
+from rlteach.training.divergence import DivergenceGuard
 from rlteach.training.evaluate import evaluate_episodes
 from rlteach.training.progress import progress_bar
 from rlteach.training.run import (
@@ -221,7 +222,7 @@ class _Lane:
         self.ep_return = 0.0
         self.metrics = UpdateMetrics(agent.device)
         self.live, self.finished = True, False
-        self.diverged_at: int | None = None
+        self.guard = DivergenceGuard(cfg.lr)
         self.stop_step: int | None = None
         self.log: CSVLogger | None = None
         self.ended = False
@@ -414,12 +415,13 @@ def _loop(cfg, seeds, lanes, learner, streams, step, stop_at) -> SeedRuns:
                 batches = [lane.replay.sample(cfg.batch_size)
                            for lane in lanes]  # fmt: skip
             loss, priority, q_mean = learner.update(batches)
-            finite = finite_rows(torch.stack([loss, q_mean], dim=1))
+            finite = stop_diverged(
+                live, step, torch.stack([loss, q_mean], dim=1),
+                ("loss", "q_mean"),
+            )  # fmt: skip
             host_priority = priority.cpu().numpy() if cfg.prioritized else None
             for lane in live:
                 if not finite[lane.k]:
-                    lane.live, lane.diverged_at = False, step
-                    lane.stop_step = step
                     continue
                 if cfg.prioritized:
                     lane.replay.update_priorities(
@@ -499,9 +501,4 @@ def _loop(cfg, seeds, lanes, learner, streams, step, stop_at) -> SeedRuns:
         )
         for lane in lanes
     ]
-    diverged = {
-        seeds[lane.k]: lane.diverged_at
-        for lane in lanes
-        if lane.diverged_at is not None
-    }
-    return SeedRuns(records, list(seeds), diverged)
+    return SeedRuns.collect(records, seeds, lanes)

@@ -39,13 +39,14 @@ from rlteach.training.batched import (
     Streams,
     call,
     check_seeds,
-    finite_rows,
     load_optimizer_slices,
     optimizer_slice,
     resume_lanes,
     stack_batches,
+    stop_diverged,
 )
 from rlteach.training.checkpoint import save_checkpoint
+from rlteach.training.divergence import DivergenceGuard
 from rlteach.training.evaluate import evaluate_episodes
 from rlteach.training.progress import progress_bar
 from rlteach.training.run import (
@@ -400,6 +401,19 @@ class SeedRuns:
     records: list[RunRecord]
     seeds: list[int]
     diverged: dict[int, int] = dataclasses.field(default_factory=dict)
+    # seed -> why it stopped: the single-seed divergence message
+    reasons: dict[int, str] = dataclasses.field(default_factory=dict)
+
+    @classmethod
+    def collect(cls, records, seeds, lanes) -> SeedRuns:
+        """The result of a batched loop whose lanes carry guards."""
+        failed = [lane for lane in lanes if lane.guard.failed]
+        return cls(
+            records,
+            list(seeds),
+            {seeds[lane.k]: lane.guard.failure.step for lane in failed},
+            {seeds[lane.k]: str(lane.guard.failure) for lane in failed},
+        )
 
     def __iter__(self):
         return iter(self.records)
@@ -427,6 +441,7 @@ class SeedRuns:
                 f"seed {s} (step {t})" for s, t in self.diverged.items()
             )
             lines.append(f"diverged: {names}; the other seeds ran to the end")
+            lines.extend(f"seed {s}: {why}" for s, why in self.reasons.items())
         return "\n".join(lines)
 
 
@@ -459,7 +474,7 @@ class _Lane:
         self.n_updates = 0
         self.live = True
         self.finished = False
-        self.diverged_at: int | None = None
+        self.guard = DivergenceGuard(cfg.lr)
         self.stop_step: int | None = None  # when it stopped before the end
         self.log: CSVLogger | None = None
 
@@ -686,13 +701,11 @@ def _loop(cfg, seeds, lanes, learner, streams, step, stop_at) -> SeedRuns:
                 metrics = learner.update(
                     [lane.replay.sample(cfg.batch_size) for lane in lanes]
                 )
-                finite = finite_rows(metrics)
+                finite = stop_diverged(
+                    live, step, metrics, lanes[0].agent.metric_names
+                )
                 for lane in live:
-                    if not lane.live:
-                        continue
-                    if not finite[lane.k]:
-                        lane.live, lane.diverged_at = False, step
-                        lane.stop_step = step
+                    if not lane.live or not finite[lane.k]:
                         continue
                     lane.metric_sum += metrics[lane.k]
                     lane.n_updates += 1
@@ -756,12 +769,7 @@ def _loop(cfg, seeds, lanes, learner, streams, step, stop_at) -> SeedRuns:
         )
         for lane in lanes
     ]
-    diverged = {
-        seeds[lane.k]: lane.diverged_at
-        for lane in lanes
-        if lane.diverged_at is not None
-    }
-    return SeedRuns(records, list(seeds), diverged)
+    return SeedRuns.collect(records, seeds, lanes)
 
 
 def run_paths(result: SeedRuns) -> list[Path]:

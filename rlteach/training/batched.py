@@ -18,7 +18,9 @@ its own seed, exactly as a single-seed run builds it; then
 - :class:`Streams` gives each seed its own torch random stream: the state
   the global generator would have in that seed's own run, swapped in
   around every draw of that seed.
-- :func:`finite_rows` is the per-seed check that stops a diverged seed.
+- :func:`stop_diverged` is the per-seed check that stops a diverged seed,
+  through the same :class:`~rlteach.training.divergence.DivergenceGuard`
+  a single-seed run uses, so its message is the same.
 - :func:`resume_lanes` reads every seed's last checkpoint back into its
   lane, for all the batched learners.
 """
@@ -259,13 +261,31 @@ def clip_grad_norms(params: Sequence[Tensor], max_norm: float) -> Tensor:
     return total
 
 
-def finite_rows(metrics: Tensor) -> list[bool]:
-    """Per seed, whether every logged quantity of its update is finite.
+def stop_diverged(
+    lanes: Sequence[Any], step: int, metrics: Tensor, names: Sequence[str]
+) -> list[bool]:
+    """Stop each live seed whose update produced a non-finite value.
 
-    ``metrics`` is ``[K, M]``. The one check that stops a diverged seed in
-    a batched run (a single place, to share with a run-wide guard).
+    ``metrics`` is ``[K, M]``, one row of the update's metrics (named by
+    ``names``) per seed; one host sync reads all K flags. A seed with a
+    non-finite value stops (``lane.live`` becomes False,
+    ``lane.stop_step`` is ``step``) and its guard (``lane.guard``, a
+    :class:`~rlteach.training.divergence.DivergenceGuard`) records which
+    quantity diverged, with the single-seed message. The other seeds go
+    on.
+
+    Returns
+    -------
+    list of bool
+        Per seed, whether its row was finite.
     """
-    return torch.isfinite(metrics).all(dim=1).tolist()
+    finite = torch.isfinite(metrics).all(dim=1).tolist()
+    for lane in lanes:
+        if lane.live and not finite[lane.k]:
+            row = dict(zip(names, metrics[lane.k].tolist(), strict=True))
+            lane.guard.check_row(step, row)
+            lane.live, lane.stop_step = False, step
+    return finite
 
 
 def resume_lanes(
