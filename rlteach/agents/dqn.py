@@ -35,13 +35,14 @@ from rlteach.replay.frames import FrameReplay
 from rlteach.replay.prioritized import PrioritizedReplay
 from rlteach.replay.uniform import UniformReplay
 from rlteach.training.checkpoint import (
+    Resumed,
     generator_state,
     load_checkpoint,
     load_state_checked,
+    resume_run,
     rng_state,
     save_checkpoint,
     set_generator_state,
-    set_rng_state,
 )
 from rlteach.training.device import (
     batch_to_device,
@@ -56,13 +57,11 @@ from rlteach.training.run import (
     CSVLogger,
     RunDir,
     RunRecord,
-    check_resume_config,
     check_run_fields,
     check_width,
     config_to_dict,
     episode_seed,
     tensorboard_writer,
-    truncate_log,
 )
 from rlteach.training.seeding import seed_streams
 
@@ -685,30 +684,9 @@ def train(
 
     run = RunDir(cfg.default_run_dir())
     run.prepare(resume, overwrite)
-    step, episode, refill_until = 0, 0, 0
-    eval_steps: list[int] = []
-    eval_means: list[float] = []
-    if resume:
-        ckpt = load_checkpoint(run.last_checkpoint, expected_algo=ALGO)
-        check_resume_config(
-            ckpt["config"],
-            config_to_dict(cfg),
-            run.last_checkpoint,
-            int(ckpt["step"]),
-        )
-        agent.load_state_dict(ckpt["agent"], run.last_checkpoint)
-        set_rng_state(ckpt["rng"])
-        step, episode = int(ckpt["step"]), int(ckpt["episode"])
-        if "replay" in ckpt:
-            replay.load_state_dict(ckpt["replay"])
-        else:  # refill until a batch of n-step windows can be sampled
-            refill = max(cfg.learning_starts, cfg.batch_size) + cfg.n_step
-            refill_until = step + refill
-        eval_steps, eval_means = (
-            list(ckpt["eval_steps"]),
-            list(ckpt["eval_means"]),
-        )
-        truncate_log(run.log_path, step)
+    at = resume_run(run, ALGO, cfg, agent, replay) if resume else Resumed()
+    step, episode, refill_until = at.step, at.episode, at.refill_until
+    eval_steps, eval_means = at.eval_steps, at.eval_means
     run.create(config_to_dict(cfg))
     log = CSVLogger(run.log_path, LOG_FIELDS, append=resume)
     tb = tensorboard_writer(run, cfg.tensorboard)

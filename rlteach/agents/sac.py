@@ -52,13 +52,14 @@ from rlteach.nets.gaussian import SquashedGaussianPolicy, scale_action
 from rlteach.nets.modes import frozen, training_mode
 from rlteach.replay.uniform import UniformReplay
 from rlteach.training.checkpoint import (
+    Resumed,
     generator_state,
     load_checkpoint,
     load_state_checked,
+    resume_run,
     rng_state,
     save_checkpoint,
     set_generator_state,
-    set_rng_state,
 )
 from rlteach.training.device import resolve_device
 from rlteach.training.divergence import DivergenceGuard
@@ -69,12 +70,10 @@ from rlteach.training.run import (
     CSVLogger,
     RunDir,
     RunRecord,
-    check_resume_config,
     check_run_fields,
     config_to_dict,
     episode_seed,
     tensorboard_writer,
-    truncate_log,
 )
 from rlteach.training.seeding import seed_streams
 
@@ -688,29 +687,12 @@ def train_loop(
     streams = seed_streams(cfg.seed)
     run = RunDir(default_run_dir(algo, cfg))
     run.prepare(resume, overwrite)
-    step, episode = 0, 0
-    start_updates = max(cfg.learning_starts, cfg.batch_size - 1)
-    eval_steps: list[int] = []
-    eval_means: list[float] = []
-    if resume:
-        ckpt = load_checkpoint(run.last_checkpoint, expected_algo=algo)
-        check_resume_config(
-            ckpt["config"],
-            config_to_dict(cfg),
-            run.last_checkpoint,
-            int(ckpt["step"]),
-        )
-        agent.load_state_dict(ckpt["agent"], run.last_checkpoint)
-        set_rng_state(ckpt["rng"])
-        step, episode = int(ckpt["step"]), int(ckpt["episode"])
-        if "replay" in ckpt:
-            replay.load_state_dict(ckpt["replay"])
-        else:  # refill until a batch of n-step windows can be sampled
-            refill = max(cfg.learning_starts, cfg.batch_size) + cfg.n_step
-            start_updates = step + refill
-        eval_steps = list(ckpt["eval_steps"])
-        eval_means = list(ckpt["eval_means"])
-        truncate_log(run.log_path, step)
+    at = resume_run(run, algo, cfg, agent, replay) if resume else Resumed()
+    step, episode = at.step, at.episode
+    eval_steps, eval_means = at.eval_steps, at.eval_means
+    start_updates = max(
+        cfg.learning_starts, cfg.batch_size - 1, at.refill_until
+    )
     run.create(config_to_dict(cfg))
     log = CSVLogger(
         run.log_path, BASE_LOG_FIELDS + agent.metric_names, append=resume

@@ -13,6 +13,7 @@ import io
 import pickle
 import random
 import zipfile
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -20,7 +21,13 @@ import numpy as np
 import torch
 
 from rlteach.errors import RLTeachError
-from rlteach.training.run import write_atomic
+from rlteach.training.run import (
+    RunDir,
+    check_resume_config,
+    config_to_dict,
+    truncate_log,
+    write_atomic,
+)
 
 FORMAT_VERSION = 1
 
@@ -137,3 +144,47 @@ def set_generator_state(rng: np.random.Generator, saved: dict) -> None:
         "has_uint32": saved["has_uint32"],
         "uinteger": saved["uinteger"],
     }
+
+
+@dataclass
+class Resumed:
+    """Where a resumed single-seed run picks up (:func:`resume_run`)."""
+
+    step: int = 0
+    episode: int = 0
+    # With no saved replay, no update before this step: the replay is
+    # refilled until a batch of n-step windows can be sampled.
+    refill_until: int = 0
+    eval_steps: list[int] = field(default_factory=list)
+    eval_means: list[float] = field(default_factory=list)
+
+
+def resume_run(
+    run: RunDir, algo: str, cfg: Any, agent: Any, replay: Any
+) -> Resumed:
+    """Load ``run``'s last checkpoint into ``agent`` and ``replay`` (when
+    it holds the replay), restore the random generators, cut ``log.csv``
+    back to the checkpoint's step, and say where the run picks up.
+
+    The checkpoint must be ``algo``'s and written with a config that
+    computes the same run (:func:`check_resume_config`).
+    """
+    path = run.last_checkpoint
+    ckpt = load_checkpoint(path, expected_algo=algo)
+    step = int(ckpt["step"])
+    check_resume_config(ckpt["config"], config_to_dict(cfg), path, step)
+    agent.load_state_dict(ckpt["agent"], path)
+    set_rng_state(ckpt["rng"])
+    resumed = Resumed(
+        step=step,
+        episode=int(ckpt["episode"]),
+        eval_steps=list(ckpt["eval_steps"]),
+        eval_means=list(ckpt["eval_means"]),
+    )
+    if "replay" in ckpt:
+        replay.load_state_dict(ckpt["replay"])
+    else:
+        refill = max(cfg.learning_starts, cfg.batch_size) + cfg.n_step
+        resumed.refill_until = step + refill
+    truncate_log(run.log_path, step)
+    return resumed
