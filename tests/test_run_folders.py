@@ -99,6 +99,30 @@ def test_resume_names_each_differing_field(tmp_path):
         dqn.train(dataclasses.replace(cfg, total_steps=50), resume=True)
 
 
+def test_a_field_added_after_the_checkpoint_resumes_at_its_default():
+    """A checkpoint written before a config field existed resumes when the
+    field is at its default (the behaviour the checkpoint's run had), and
+    is refused, naming it, when the field is set to something else."""
+    from rlteach.training.run import (
+        check_resume_config,
+        config_defaults,
+        config_to_dict,
+    )
+
+    cfg = dqn.make_config("cartpole")
+    defaults = config_defaults(cfg)
+    assert defaults["lr"] == dqn.DQNConfig.lr
+    current = config_to_dict(cfg)
+    older = dict(current)
+    del older["eval_epsilon"]  # a field the older code did not have
+    check_resume_config(older, current, "last.pt", 0, defaults)
+    with pytest.raises(RLTeachError, match="eval_epsilon"):
+        check_resume_config(older, current, "last.pt", 0)  # no defaults
+    changed = dict(current, eval_epsilon=0.05)
+    with pytest.raises(RLTeachError, match=r"eval_epsilon \(None in"):
+        check_resume_config(older, changed, "last.pt", 0, defaults)
+
+
 def test_dqn_resume_without_replay_at_n3_refills(tmp_path):
     cfg = tiny(tmp_path, total_steps=500, n_step=3, checkpoint_every=100)
     dqn.train(cfg, stop_at=250)

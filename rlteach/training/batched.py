@@ -41,6 +41,7 @@ from rlteach.errors import RLTeachError, require
 from rlteach.training.checkpoint import load_checkpoint
 from rlteach.training.run import (
     check_resume_config,
+    config_defaults,
     config_to_dict,
     truncate_log,
 )
@@ -321,7 +322,11 @@ def resume_lanes(
             "--seeds",
         )
         check_resume_config(
-            ckpt["config"], config_to_dict(lane.cfg), path, int(ckpt["step"])
+            ckpt["config"],
+            config_to_dict(lane.cfg),
+            path,
+            int(ckpt["step"]),
+            config_defaults(lane.cfg),
         )
         lane.agent.load_state_dict(ckpt["agent"], path)
         if "replay" in ckpt:

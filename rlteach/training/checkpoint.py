@@ -24,6 +24,7 @@ from rlteach.errors import RLTeachError
 from rlteach.training.run import (
     RunDir,
     check_resume_config,
+    config_defaults,
     config_to_dict,
     truncate_log,
     write_atomic,
@@ -172,7 +173,9 @@ def resume_run(
     path = run.last_checkpoint
     ckpt = load_checkpoint(path, expected_algo=algo)
     step = int(ckpt["step"])
-    check_resume_config(ckpt["config"], config_to_dict(cfg), path, step)
+    check_resume_config(
+        ckpt["config"], config_to_dict(cfg), path, step, config_defaults(cfg)
+    )
     agent.load_state_dict(ckpt["agent"], path)
     set_rng_state(ckpt["rng"])
     resumed = Resumed(

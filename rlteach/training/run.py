@@ -225,12 +225,39 @@ RESUME_IGNORED = (
 )
 
 
+def config_defaults(cfg: Any) -> dict:
+    """The default value of each field of a config dataclass that has
+    one, converted as :func:`config_to_dict` converts values."""
+    defaults = {}
+    for f in dataclasses.fields(cfg):
+        if f.default is not dataclasses.MISSING:
+            value = f.default
+        elif f.default_factory is not dataclasses.MISSING:
+            value = f.default_factory()
+        else:
+            continue
+        defaults[f.name] = (
+            config_to_dict(value) if dataclasses.is_dataclass(value) else value
+        )
+    return defaults
+
+
 def check_resume_config(
-    saved: dict, current: dict, path: Path | str, step: int
+    saved: dict,
+    current: dict,
+    path: Path | str,
+    step: int,
+    defaults: dict | None = None,
 ) -> None:
     """Refuse to resume a checkpoint written with settings that change
     the run, naming each differing field (``RESUME_IGNORED`` fields and a
-    raised ``total_steps`` are allowed)."""
+    raised ``total_steps`` are allowed).
+
+    A field the checkpoint does not have was added to the config after it
+    was written; new fields default to the earlier behaviour, so a field
+    absent from ``saved`` and at its value in ``defaults`` (see
+    :func:`config_defaults`) is no difference."""
+    defaults = defaults or {}
     names = sorted(
         (set(saved) | set(current)) - set(RESUME_IGNORED) - {"total_steps"}
     )
@@ -238,6 +265,9 @@ def check_resume_config(
         f"{n} ({saved.get(n)!r} in the checkpoint, {current.get(n)!r} now)"
         for n in names
         if saved.get(n) != current.get(n)
+        and not (
+            n not in saved and n in defaults and current.get(n) == defaults[n]
+        )
     ]
     if differ:
         raise RLTeachError(
