@@ -39,6 +39,22 @@ def test_descent_on_an_exact_prefix_sum_skips_zero_leaves(leaves):
     assert np.all(np.asarray(leaves)[found] > 0)
 
 
+@pytest.mark.parametrize("top", [2, 4])
+def test_exact_prefix_sums_of_the_top_level_skip_zero_nodes(top):
+    """The top level is searched with ``searchsorted(side="right")``: a u
+    on the boundary of a top node whose whole subtree has zero mass goes
+    past it, as in the levels below."""
+    # fanout 2, 8 leaves: top nodes of 4, 2 leaves; some subtrees all zero
+    leaves = [0.0, 0.0, 1.0, 2.0, 0.0, 0.0, 0.0, 3.0]
+    tree = SumTree(len(leaves), fanout=2, top=top)
+    tree.update(np.arange(len(leaves)), leaves)
+    cum = np.cumsum(leaves)
+    u = np.unique(np.concatenate([[0.0], cum[cum < cum[-1]]]))
+    found = tree.find(u)
+    np.testing.assert_array_equal(found, np.searchsorted(cum, u, "right"))
+    assert np.all(np.asarray(leaves)[found] > 0)
+
+
 def test_an_update_of_more_than_one_chunk_refreshes_every_ancestor():
     n = 10_000  # more than the 4,096 leaves one refresh pass takes
     tree = SumTree(n, fanout=4, top=1)
