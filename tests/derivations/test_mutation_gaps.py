@@ -223,3 +223,132 @@ def test_sigma0_defaults_to_one_half():
             m.sigma0 for m in net.modules() if isinstance(m, NoisyLinear)
         ]
         assert sigmas and set(sigmas) == {0.5}
+
+
+# -- gaps found by the full mutation run (book/performance.md, "Quality") ---
+
+
+def test_gridworld_moves_one_cell_in_a_grid_of_three_rows():
+    """In a 3 x 3 grid the middle cell's moves reach its four neighbours
+    (in two rows, a move of two cells and one are the same after the
+    wall)."""
+    P, _, _ = soft.gridworld_mdp(3, 3, slip=0.0)
+    middle = 4  # row 1, column 1
+    assert [int(P[middle, a].argmax()) for a in range(4)] == [1, 5, 7, 3]
+    assert soft.gridworld_mdp()[0].shape == (12, 4, 12)  # 3 x 4 by default
+    assert soft.chain_mdp()[0].shape == (5, 2, 5)  # 5 states by default
+
+
+def test_policy_iteration_evaluates_with_alpha_zero_and_keeps_history():
+    P, R, gamma = soft.chain_mdp(4, slip=0.1, gamma=0.8, left_reward=0.2)
+    pi, q, history = soft.policy_iteration(P, R, gamma, 1e-10)
+    # q is the hard fixed point: Q = R + gamma P max_a' Q
+    backup = R + gamma * P @ q.max(axis=1)
+    np.testing.assert_allclose(q, backup, atol=1e-8)
+    assert history and all(len(h) == 2 for h in history)
+    np.testing.assert_array_equal(history[-1][0], pi)
+
+
+@pytest.mark.parametrize(
+    "fn",
+    [
+        lambda q: soft.soft_value(q, 0.0),
+        lambda q: soft.soft_policy(q, 0.0),
+        lambda q: soft.soft_policy_iteration(*soft.chain_mdp(3), 0.0, 1e-6),
+    ],
+)
+def test_soft_functions_refuse_alpha_zero(fn):
+    with pytest.raises(RLTeachError, match="alpha"):
+        fn(np.zeros((3, 2)))
+
+
+def test_sum_tree_scalar_priority_scalar_read_and_small_totals():
+    tree = SumTree(4)
+    tree.update([0, 1], 0.25)  # one priority for several leaves
+    np.testing.assert_array_equal(tree[[0, 1]], [0.25, 0.25])
+    assert np.ndim(tree[1]) == 0 and tree[1] == 0.25
+    # a total below 1 can be sampled
+    assert set(tree.sample(8, np.random.default_rng(0)).tolist()) <= {0, 1}
+
+
+def test_sum_tree_sample_draws_one_independent_u_per_segment():
+    tree = SumTree(8, fanout=2, top=1)
+    p = np.arange(1.0, 9.0)
+    tree.update(np.arange(8), p)
+    got = tree.sample(5, np.random.default_rng(3))
+    rng = np.random.default_rng(3)
+    u = (np.arange(5) + rng.random(5)) * p.sum() / 5
+    np.testing.assert_array_equal(got, tree.find(u))
+
+
+def test_sum_tree_state_without_a_fanout_is_a_binary_tree():
+    binary = SumTree(8, fanout=2, top=1)
+    binary.update(np.arange(8), np.arange(8.0))
+    state = binary.state_dict()
+    state.pop("fanout", None)  # written before the fan-out was configurable
+    restored = SumTree(8, fanout=2, top=1)
+    restored.load_state_dict(state)
+    np.testing.assert_array_equal(restored[np.arange(8)], np.arange(8.0))
+    with pytest.raises(RLTeachError, match="fan-out"):
+        SumTree(8, fanout=4, top=1).load_state_dict(state)
+
+
+def test_prioritized_replay_over_a_filled_storage_and_its_ranges():
+    storage = UniformReplay(16, (2,), np.float32, (), np.int64, seed=0)
+    for t in range(5):
+        storage.add([t, t], 0, 1.0, [t + 1, t + 1], False, False)
+    buf = PrioritizedReplay(storage, 0.5, 0.4, 1.0, 10)
+    valid = storage.valid_at(np.arange(16))
+    assert valid.sum() >= 4
+    np.testing.assert_array_equal(buf.tree[np.flatnonzero(valid)], 1.0)
+    assert buf.tree.total == valid.sum()
+    batch = buf.sample(4, step=0)
+    assert batch.weights.dtype == torch.float32
+    # the ends of each documented range are accepted
+    PrioritizedReplay(UniformReplay(4, (2,), np.float32, (), np.int64),
+                      0.0, 0.0, 1.0, 1)  # fmt: skip
+
+
+def test_policy_shapes_bounds_and_given_noise():
+    policy = SquashedGaussianPolicy(1, 3, (8,))  # obs_dim 1; Hopper's 3
+    obs = torch.randn(4, 1)
+    mu, log_std = policy.distribution_params(obs)
+    assert mu.shape == log_std.shape == (4, 3)
+    noise = torch.randn(4, 3)
+    action, _ = policy(obs, noise=noise)
+    torch.testing.assert_close(action, torch.tanh(mu + log_std.exp() * noise))
+    with pytest.raises(RLTeachError, match="log_std_bounds|lo"):
+        SquashedGaussianPolicy(2, 1, (8,), log_std_bounds=(1.0, 1.0))
+
+
+def test_noisy_layers_take_the_given_sigma0_and_one_input():
+    from rlteach.nets.noisy import linear_layer
+
+    layer = linear_layer(True, 0.1)(3, 2)
+    assert layer.sigma0 == 0.1
+    NoisyLinear(1, 1)  # one input feature is a valid layer
+    with pytest.raises(RLTeachError, match="sigma0"):
+        NoisyLinear(2, 2, sigma0=-0.1)
+    NoisyLinear(2, 2, sigma0=0.0)  # sigma0 = 0: a plain linear layer
+
+
+def test_sac_actor_loss_accepts_alpha_zero():
+    log_pi, q = torch.tensor([-1.0, 0.5]), torch.tensor([2.0, 3.0])
+    loss = losses.sac_actor_loss(log_pi, q, q + 1, 0.0)
+    assert loss.item() == pytest.approx(-2.5)
+
+
+def test_a_support_that_is_not_one_dimensional_or_evenly_spaced_is_refused():
+    from rlteach import distributional
+
+    probs = torch.full((2, 3), 1 / 3)
+    args = (torch.zeros(2), torch.zeros(2), 0.9)
+    with pytest.raises(RLTeachError, match="support"):
+        distributional.categorical_projection(
+            probs, *args, torch.tensor([[0.0, 1.0, 2.0], [0.0, 1.0, 2.0]])
+        )
+    # gaps of 0.99 and 1.01 (1% off): not evenly spaced
+    with pytest.raises(RLTeachError, match="evenly spaced"):
+        distributional.categorical_projection(
+            probs, *args, torch.tensor([0.0, 0.99, 2.0])
+        )
