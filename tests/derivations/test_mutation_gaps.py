@@ -228,13 +228,13 @@ def test_sigma0_defaults_to_one_half():
 # -- gaps found by the full mutation run (book/performance.md, "Quality") ---
 
 
-def test_gridworld_moves_one_cell_in_a_grid_of_three_rows():
-    """In a 3 x 3 grid the middle cell's moves reach its four neighbours
-    (in two rows, a move of two cells and one are the same after the
-    wall)."""
-    P, _, _ = soft.gridworld_mdp(3, 3, slip=0.0)
-    middle = 4  # row 1, column 1
-    assert [int(P[middle, a].argmax()) for a in range(4)] == [1, 5, 7, 3]
+def test_gridworld_moves_one_cell_in_a_grid_of_four_rows():
+    """Away from the walls each action moves one cell (in fewer rows a
+    move of two cells and one end on the same cell at the wall)."""
+    P, _, _ = soft.gridworld_mdp(4, 3, slip=0.0)
+    # states 0 1 2 / 3 4 5 / 6 7 8 / 9 10 11; actions up, right, down, left
+    assert [int(P[7, a].argmax()) for a in range(4)] == [4, 8, 10, 6]
+    assert [int(P[4, a].argmax()) for a in range(4)] == [1, 5, 7, 3]
     assert soft.gridworld_mdp()[0].shape == (12, 4, 12)  # 3 x 4 by default
     assert soft.chain_mdp()[0].shape == (5, 2, 5)  # 5 states by default
 
@@ -347,8 +347,8 @@ def test_a_support_that_is_not_one_dimensional_or_evenly_spaced_is_refused():
         distributional.categorical_projection(
             probs, *args, torch.tensor([[0.0, 1.0, 2.0], [0.0, 1.0, 2.0]])
         )
-    # gaps of 0.99 and 1.01 (1% off): not evenly spaced
+    # steps of 0.499 and 0.501 around 0.5 (0.2% off): not evenly spaced
     with pytest.raises(RLTeachError, match="evenly spaced"):
         distributional.categorical_projection(
-            probs, *args, torch.tensor([0.0, 0.99, 2.0])
+            probs, *args, torch.tensor([0.0, 0.499, 1.0], dtype=torch.float64)
         )
