@@ -272,13 +272,16 @@ def test_sum_tree_scalar_priority_scalar_read_and_small_totals():
 
 
 def test_sum_tree_sample_draws_one_independent_u_per_segment():
-    tree = SumTree(8, fanout=2, top=1)
-    p = np.arange(1.0, 9.0)
-    tree.update(np.arange(8), p)
-    got = tree.sample(5, np.random.default_rng(3))
-    rng = np.random.default_rng(3)
-    u = (np.arange(5) + rng.random(5)) * p.sum() / 5
-    np.testing.assert_array_equal(got, tree.find(u))
+    """u_b = (b + U_b) total / B with independent U_b: with 1,000 equal
+    leaves and 10 segments, the leaf drawn in segment b is 100 b plus
+    100 U_b, so the offsets inside the segments differ."""
+    tree = SumTree(1000, fanout=4, top=1)
+    tree.update(np.arange(1000), 1.0)
+    got = tree.sample(10, np.random.default_rng(3))
+    expected = np.floor((np.arange(10) + np.random.default_rng(3).random(10))
+                        * 100).astype(np.int64)  # fmt: skip
+    np.testing.assert_array_equal(got, expected)
+    assert len(set((got % 100).tolist())) > 1
 
 
 def test_sum_tree_state_without_a_fanout_is_a_binary_tree():
