@@ -499,47 +499,11 @@ class DQNAgent:
             self.q_net.reset_noise()
             self.target_net.reset_noise()
         batch = batch_to_device(batch, self.device)
-        obs = batch.obs if self.atari else batch.obs.float()
-        next_obs = batch.next_obs if self.atari else batch.next_obs.float()
-        action = batch.action.long().reshape(-1)
-        rows = torch.arange(action.shape[0], device=self.device)
         weights = batch.weights if cfg.prioritized else None
         if cfg.distributional:
-            logits = self.q_net(obs)[rows, action]  # [B, N]
-            with torch.no_grad():
-                next_logits = self.target_net(next_obs)  # [B, A, N]
-                next_probs = F.softmax(next_logits, dim=-1)
-                chooser = self.q_net if cfg.double else self.target_net
-                next_a = self.expected_q(chooser, next_obs).argmax(dim=1)
-                target = distributional.categorical_projection(
-                    next_probs[rows, next_a],
-                    batch.reward,
-                    batch.done,
-                    batch.discount,
-                    self.z,
-                )
-            loss = losses.categorical_loss(logits, target, weights)
-            priority = losses.categorical_kl(logits.detach(), target)
-            q_mean = (F.softmax(logits.detach(), -1) * self.z).sum(-1).mean()
+            loss, priority, q_mean = self.distributional_loss(batch, weights)
         else:
-            q = self.q_net(obs)[rows, action]
-            with torch.no_grad():
-                next_q_target = self.target_net(next_obs)
-                if cfg.double:
-                    y = targets.double_q_target(
-                        batch.reward,
-                        batch.done,
-                        self.q_net(next_obs),
-                        next_q_target,
-                        batch.discount,
-                    )
-                else:
-                    y = targets.td_target(
-                        batch.reward, batch.done, next_q_target, batch.discount
-                    )
-            loss = losses.bellman_loss(q, y, cfg.loss, weights)
-            priority = (y - q.detach()).abs()
-            q_mean = q.detach().mean()
+            loss, priority, q_mean = self.td_loss(batch, weights)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         if cfg.max_grad_norm > 0:
@@ -549,6 +513,67 @@ class DQNAgent:
         if cfg.target_update == "soft":
             self.target_pair.soft_update(cfg.tau)
         return loss.detach(), priority, q_mean
+
+    def _inputs(self, batch) -> tuple[torch.Tensor, ...]:
+        """(obs, next_obs, action, rows) of a batch already on the device;
+        ``rows`` = 0..B-1, to pick each sample's action."""
+        obs = batch.obs if self.atari else batch.obs.float()
+        next_obs = batch.next_obs if self.atari else batch.next_obs.float()
+        action = batch.action.long().reshape(-1)
+        rows = torch.arange(action.shape[0], device=self.device)
+        return obs, next_obs, action, rows
+
+    def td_loss(
+        self, batch, weights: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """DQN's loss on a batch: Q(s, a) against the TD target y (Double
+        DQN's target with ``cfg.double``). Returns (loss, per-sample
+        priority |y - Q|, mean Q)."""
+        obs, next_obs, action, rows = self._inputs(batch)
+        q = self.q_net(obs)[rows, action]
+        with torch.no_grad():
+            next_q_target = self.target_net(next_obs)
+            if self.cfg.double:
+                y = targets.double_q_target(
+                    batch.reward,
+                    batch.done,
+                    self.q_net(next_obs),
+                    next_q_target,
+                    batch.discount,
+                )
+            else:
+                y = targets.td_target(
+                    batch.reward, batch.done, next_q_target, batch.discount
+                )
+        loss = losses.bellman_loss(q, y, self.cfg.loss, weights)
+        priority = (y - q.detach()).abs()
+        q_mean = q.detach().mean()
+        return loss, priority, q_mean
+
+    def distributional_loss(
+        self, batch, weights: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """C51's loss on a batch: the cross-entropy to the projected
+        target distribution. Returns (loss, per-sample priority: the KL,
+        mean Q: the mean of the distribution)."""
+        obs, next_obs, action, rows = self._inputs(batch)
+        logits = self.q_net(obs)[rows, action]  # [B, N]
+        with torch.no_grad():
+            next_logits = self.target_net(next_obs)  # [B, A, N]
+            next_probs = F.softmax(next_logits, dim=-1)
+            chooser = self.q_net if self.cfg.double else self.target_net
+            next_a = self.expected_q(chooser, next_obs).argmax(dim=1)
+            target = distributional.categorical_projection(
+                next_probs[rows, next_a],
+                batch.reward,
+                batch.done,
+                batch.discount,
+                self.z,
+            )
+        loss = losses.categorical_loss(logits, target, weights)
+        priority = losses.categorical_kl(logits.detach(), target)
+        q_mean = (F.softmax(logits.detach(), -1) * self.z).sum(-1).mean()
+        return loss, priority, q_mean
 
     def state_dict(self) -> dict:
         return {
