@@ -79,24 +79,38 @@ def _full_scale_cells(text: str) -> list[str]:
     )
 
 
-def chapter_run_names(tmp_path: Path) -> dict[str, set[str]]:
+def chapter_run_names(
+    tmp_path: Path, chapters: list[Path] | None = None
+) -> dict[str, set[str]]:
     """Every run name a chapter's full-scale cells read from results/.
 
     The cells are executed with ``results_path`` and ``pending`` recording
     their arguments (and returning folders that do not exist), and
-    plotting replaced by mocks.
+    plotting replaced by mocks. ``results.full_scale`` reads a sweep
+    entry's runs through ``results_path``; an entry that no sweep file
+    defines is recorded under its own name, which is no run's name.
     """
     import rlteach.book
     from rlteach import results
     from rlteach.agents import ddpg, dqn, sac
 
+    entries = {s.entry for p in SWEEP_FILES for s in sweep.load_sweep(p)}
+    real_full_scale = results.full_scale
+    if chapters is None:
+        chapters = sorted((ROOT / "book").glob("[0-9][0-9]_*.md"))
     found: dict[str, set[str]] = {}
-    for chapter in sorted((ROOT / "book").glob("[0-9][0-9]_*.md")):
+    for chapter in chapters:
         names: set[str] = set()
 
         def results_path(*parts, must_exist=False, _names=names):
             _names.add(parts[0])
             return tmp_path / "absent" / Path(*parts)
+
+        def full_scale(entry, what="", _names=names):
+            if entry not in entries:
+                _names.add(entry)
+                return []
+            return real_full_scale(entry, what)
 
         stub_book = types.SimpleNamespace(
             results_path=results_path, pending=lambda *a, **k: None
@@ -128,6 +142,7 @@ def chapter_run_names(tmp_path: Path) -> dict[str, set[str]]:
             with (
                 mock.patch.object(rlteach.book, "results_path", results_path),
                 mock.patch.object(rlteach.book, "pending", stub_book.pending),
+                mock.patch.object(results, "full_scale", full_scale),
             ):
                 exec(compile(tree, str(chapter), "exec"), ns)
         if names:
@@ -139,8 +154,12 @@ def test_every_run_name_a_chapter_reads_is_in_a_sweep_file(tmp_path):
     in_sweeps = {s.name for p in SWEEP_FILES for s in sweep.load_sweep(p)}
     chapters = chapter_run_names(tmp_path)
     read = set().union(*chapters.values())
-    # the chapters read both families' runs: the parse found them
-    assert len(chapters) >= 8 and len(read) >= 30
+    # the chapters read both families' runs: the parse found them, in
+    # every chapter with an "At full scale" section that shows runs
+    assert len(read) >= 30
+    assert {stem[:2] for stem in chapters} >= {
+        f"{n:02d}" for n in (*range(1, 10), 11, 12, 13, 14)
+    }
     assert {"sac-hopper-auto-s0", "dqn-pong-nature-s0"} <= read
     missing = {
         chapter: sorted(names - in_sweeps)
@@ -148,6 +167,32 @@ def test_every_run_name_a_chapter_reads_is_in_a_sweep_file(tmp_path):
         if names - in_sweeps
     }
     assert not missing, f"runs read by chapters but in no sweep: {missing}"
+
+
+def test_the_chapter_parse_finds_names_that_no_sweep_file_makes(tmp_path):
+    chapter = tmp_path / "99_made_up.md"
+    chapter.write_text(
+        "## At full scale\n\n"
+        "```{code-cell} ipython3\n"
+        "from rlteach import results\n\n"
+        "runs = results.full_scale('dqn-pong-nature', 'Nature DQN on Pong')\n"
+        "runs += results.full_scale('dqn-pong-made-up', 'a made-up entry')\n"
+        "old = book.results_path('sac-made-up-s0')\n"
+        "```\n\n## Exercises\n"
+    )
+    in_sweeps = {s.name for p in SWEEP_FILES for s in sweep.load_sweep(p)}
+    found = chapter_run_names(tmp_path, [chapter])
+    assert found == {
+        "99_made_up": {
+            "dqn-pong-nature-s0",
+            "dqn-pong-made-up",
+            "sac-made-up-s0",
+        }
+    }
+    assert found["99_made_up"] - in_sweeps == {
+        "dqn-pong-made-up",
+        "sac-made-up-s0",
+    }
 
 
 @pytest.mark.parametrize(
