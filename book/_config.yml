@@ -67,6 +67,11 @@ sphinx:
     math_numfig: true
     math_eqref_format: "({number})"
     numfig: true
+    # Figures are numbered per chapter ("Figure 7.2") and cited with
+    # {numref}`fig-<chapter>-<what>`; captions come from the cells'
+    # `mystnb: figure:` options.
+    numfig_format:
+      figure: "Figure %s"
     # Stream outputs (stdout, a progress bar's final state) as one block.
     nb_merge_streams: true
     myst_heading_anchors: 3

@@ -151,7 +151,16 @@ def test_html_builds_offline_without_executing(book_html):
     pages = [e for e in present if not (html / f"{e}.html").is_file()]
     assert not pages, f"no HTML page for {pages}"
     assert (html / "index.html").is_file()
-    bad = [w for w in result.warnings if NONEXISTING not in w]
+    # Built without executing, a code cell has no outputs and so no
+    # figure: a {numref} to a figure cell's label is undefined here, and
+    # only here (figure_problems checks the labels against the sources;
+    # `rlteach book` resolves them).
+    figures = set(figure_labels(_pages_text()))
+    bad = [
+        w
+        for w in result.warnings
+        if NONEXISTING not in w and _undefined_label(w) not in figures
+    ]
     if bad:
         pytest.fail(
             "the book build has warnings (missing references, includes, "
@@ -175,6 +184,121 @@ def test_html_builds_offline_without_executing(book_html):
     assert (html / "_static" / "mathjax" / "tex-mml-chtml.js").is_file()
     fonts = html / "_static" / "mathjax" / "output" / "chtml" / "fonts"
     assert any(fonts.rglob("*.woff"))
+
+
+# --------------------------------------------------------------------------
+# figures: numbered, captioned, cited by number
+
+#: {numref}`fig-x` or {numref}`Figure %s <fig-x>`
+NUMREF = re.compile(r"\{numref\}`(?:[^`<]*<)?([^`<>]+)>?`")
+
+
+def _pages_text() -> dict[str, str]:
+    """The MyST text of every notebook page of the toc."""
+    return {
+        e: (BOOK / f"{e}.md").read_text(encoding="utf-8")
+        for e in book.toc_entries(BOOK)
+        if book.is_notebook(BOOK / f"{e}.md")
+    }
+
+
+def _undefined_label(warning: str) -> str | None:
+    m = re.search(r"undefined label: '([^']+)'", warning)
+    return m.group(1) if m else None
+
+
+def _figure_cells(text: str):
+    """(section title, figure options) of each code cell that has a
+    MyST-NB figure caption (``mystnb: figure:`` in its metadata)."""
+    import jupytext
+
+    section = ""
+    for cell in jupytext.reads(text, fmt="md:myst").cells:
+        if cell.cell_type == "markdown":
+            heads = re.findall(r"^#+\s+(.*)$", cell.source, re.M)
+            section = heads[-1] if heads else section
+        elif cell.cell_type == "code":
+            figure = cell.metadata.get("mystnb", {}).get("figure")
+            if figure is not None:
+                yield section, figure
+
+
+def figure_labels(pages: dict[str, str]) -> list[str]:
+    """Every figure label the pages define, in order, repeats included."""
+    return [
+        str(figure.get("name", ""))
+        for text in pages.values()
+        for _, figure in _figure_cells(text)
+    ]
+
+
+def figure_problems(pages: dict[str, str]) -> list[str]:
+    """What is wrong with the figures of ``pages`` (name -> MyST text): a
+    figure without a caption or whose label is not
+    ``fig-<chapter>-<what>``, a label defined twice, a captioned figure in
+    an "At full scale" section (drawn only once its runs are in
+    results/, so a {numref} to it would break the build), and a {numref}
+    that names no figure of the book."""
+    problems, seen = [], {}
+    for page, text in pages.items():
+        slug = re.sub(r"^\d+_", "", page).replace("_", "-")
+        for section, figure in _figure_cells(text):
+            name = str(figure.get("name", ""))
+            if not re.fullmatch(rf"fig-{slug}-[a-z0-9]+(-[a-z0-9]+)*", name):
+                problems.append(
+                    f"{page}: figure label {name!r} is not fig-{slug}-<what>"
+                )
+            if not str(figure.get("caption", "")).strip():
+                problems.append(f"{page}: figure {name} has no caption")
+            if section.lower().startswith("at full scale"):
+                problems.append(
+                    f"{page}: figure {name} is in the section {section!r}, "
+                    "drawn only when its runs exist"
+                )
+            seen.setdefault(name, []).append(page)
+    for name, where in seen.items():
+        if len(where) > 1:
+            problems.append(
+                f"figure label {name} is defined {len(where)} times "
+                f"({', '.join(where)})"
+            )
+    for page, text in pages.items():
+        for label in NUMREF.findall(text):
+            if label not in seen:
+                problems.append(f"{page}: {{numref}}`{label}` names no figure")
+    return problems
+
+
+def test_figure_problems_finds_what_is_wrong():
+    def cell(name: str, caption: str) -> str:
+        return (
+            "```{code-cell} ipython3\n---\nmystnb:\n  figure:\n"
+            f"    caption: {caption}\n    name: {name}\n---\n"
+            "plt.show()\n```\n"
+        )
+
+    good = HEADER + "# Demo\n\n" + cell("fig-demo-curve", "A curve.")
+    assert figure_problems({"01_demo": good}) == []
+    cited = good + "\n{numref}`fig-demo-curve` and {numref}`fig-demo-typo`.\n"
+    problems = figure_problems(
+        {
+            "01_demo": cited,
+            "02_other": HEADER
+            + "# Other\n\n"
+            + cell("fig-other-a", "''")
+            + cell("fig-demo-curve", "Again.")
+            + "\n## At full scale\n\n"
+            + cell("fig-other-b", "Pending runs."),
+        }
+    )
+    assert problems == [
+        "02_other: figure fig-other-a has no caption",
+        "02_other: figure label 'fig-demo-curve' is not fig-other-<what>",
+        "02_other: figure fig-other-b is in the section 'At full scale', "
+        "drawn only when its runs exist",
+        "figure label fig-demo-curve is defined 2 times (01_demo, 02_other)",
+        "01_demo: {numref}`fig-demo-typo` names no figure",
+    ]
 
 
 # --------------------------------------------------------------------------
