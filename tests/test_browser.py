@@ -278,14 +278,19 @@ _PAGE_JS = """async () => {
   const maths = [...art.querySelectorAll('div.math')];
   const untypeset = maths.filter(m => !m.querySelector('mjx-container'))
     .map(m => m.textContent.slice(0, 80));
+  // an equation must fit the column and its own box: the box of a
+  // numbered equation leaves room for the number, and MathJax clips (or
+  // scrolls) what is wider than the box
   const overflow = [...art.querySelectorAll('mjx-container[display="true"]')]
     .map(c => {
       const m = c.querySelector('mjx-math') || c;
       const r = m.getBoundingClientRect();
-      return {left: r.left, right: r.right, text: c.closest('div.math')
-        ? c.closest('div.math').id : ''};
+      const box = c.getBoundingClientRect();
+      return {left: r.left, right: r.right, box: [box.left, box.right],
+        text: c.closest('div.math') ? c.closest('div.math').id : ''};
     })
-    .filter(r => r.right > column.right + 1 || r.left < column.left - 1);
+    .filter(r => r.right > column.right + 1 || r.left < column.left - 1
+      || r.right > r.box[1] + 1 || r.left < r.box[0] - 1);
   const media = [...art.querySelectorAll('img, video')];
   await Promise.all(media.map(m => new Promise(res => {
     if (m.tagName === 'IMG' ? m.complete : m.readyState >= 1) return res();
@@ -404,7 +409,8 @@ def check_html_pages(html: Path, pages: list[str], shots: Path) -> dict:
                     bad.append("no equations on the page")
                 bad += [f"not typeset: {t}" for t in state["untypeset"]]
                 bad += [
-                    f"overflows the column: {o}" for o in state["overflow"]
+                    f"overflows the column or its box: {o}"
+                    for o in state["overflow"]
                 ]
                 bad += [f"broken media: {b}" for b in state["broken"]]
                 if bad:
@@ -418,8 +424,9 @@ def check_html_pages(html: Path, pages: list[str], shots: Path) -> dict:
 
 def test_the_html_book_renders_in_a_browser(book_html):
     """One chapter per part: MathJax typeset every equation (no raw $$),
-    every image and video loads, no equation overflows the text column at
-    1280 px, and no console errors or failed requests."""
+    every image and video loads, no equation overflows the text column or
+    its own box (beside its number) at 1280 px, and no console errors or
+    failed requests."""
     pages = _part_openers()
     assert len(pages) >= 3, pages
     problems = check_html_pages(
