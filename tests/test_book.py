@@ -269,6 +269,15 @@ def figure_problems(pages: dict[str, str]) -> list[str]:
     return problems
 
 
+def test_every_numref_names_a_figure_of_the_book():
+    """Labels are unique, every figure has a caption, and every {numref}
+    names one of them."""
+    pages = _pages_text()
+    assert len(figure_labels(pages)) >= 14  # at least one per chapter
+    problems = figure_problems(pages)
+    assert not problems, "\n".join(problems)
+
+
 def test_figure_problems_finds_what_is_wrong():
     def cell(name: str, caption: str) -> str:
         return (
