@@ -19,6 +19,18 @@ from rlteach.replay import PrioritizedReplay, SumTree, UniformReplay
 # -- sum tree ---------------------------------------------------------------
 
 
+def assert_prefix_sums_skip_zero_leaves(leaves, top):
+    """Every u equal to a prefix sum of ``leaves`` (and 0) is found at the
+    first leaf whose running sum exceeds it, which has positive mass."""
+    tree = SumTree(len(leaves), fanout=2, top=top)
+    tree.update(np.arange(len(leaves)), leaves)
+    cum = np.cumsum(leaves)
+    u = np.unique(np.concatenate([[0.0], cum[cum < cum[-1]]]))
+    found = tree.find(u)
+    np.testing.assert_array_equal(found, np.searchsorted(cum, u, "right"))
+    assert np.all(np.asarray(leaves)[found] > 0)
+
+
 @pytest.mark.parametrize(
     "leaves",
     [
@@ -30,13 +42,7 @@ from rlteach.replay import PrioritizedReplay, SumTree, UniformReplay
 def test_descent_on_an_exact_prefix_sum_skips_zero_leaves(leaves):
     """u equal to a prefix sum belongs to the next leaf of positive mass
     (strict ``cum > u``): never to a zero-priority leaf before it."""
-    tree = SumTree(len(leaves), fanout=2, top=1)
-    tree.update(np.arange(len(leaves)), leaves)
-    cum = np.cumsum(leaves)
-    u = np.unique(np.concatenate([[0.0], cum[cum < cum[-1]]]))
-    found = tree.find(u)
-    np.testing.assert_array_equal(found, np.searchsorted(cum, u, "right"))
-    assert np.all(np.asarray(leaves)[found] > 0)
+    assert_prefix_sums_skip_zero_leaves(leaves, top=1)
 
 
 @pytest.mark.parametrize("top", [2, 4])
@@ -46,13 +52,7 @@ def test_exact_prefix_sums_of_the_top_level_skip_zero_nodes(top):
     past it, as in the levels below."""
     # fanout 2, 8 leaves: top nodes of 4, 2 leaves; some subtrees all zero
     leaves = [0.0, 0.0, 1.0, 2.0, 0.0, 0.0, 0.0, 3.0]
-    tree = SumTree(len(leaves), fanout=2, top=top)
-    tree.update(np.arange(len(leaves)), leaves)
-    cum = np.cumsum(leaves)
-    u = np.unique(np.concatenate([[0.0], cum[cum < cum[-1]]]))
-    found = tree.find(u)
-    np.testing.assert_array_equal(found, np.searchsorted(cum, u, "right"))
-    assert np.all(np.asarray(leaves)[found] > 0)
+    assert_prefix_sums_skip_zero_leaves(leaves, top=top)
 
 
 def test_an_update_of_more_than_one_chunk_refreshes_every_ancestor():
