@@ -67,9 +67,11 @@ sphinx:
     math_numfig: true
     math_eqref_format: "({number})"
     numfig: true
-    # Figures are numbered per chapter ("Figure 7.2") and cited with
-    # {numref}`fig-<chapter>-<what>`; captions come from the cells'
-    # `mystnb: figure:` options.
+    # Figures are numbered per chapter ("Figure 7.2"); captions come from
+    # the cells' `mystnb: figure:` options. The prose cites them as
+    # [Figure 7.2](#fig-<chapter>-<what>), not {numref}: JupyterLab's MyST
+    # renderer does not see figures made by code cells, and resolves the
+    # link; tests/test_book.py checks each written number is Sphinx's.
     numfig_format:
       figure: "Figure %s"
     # Stream outputs (stdout, a progress bar's final state) as one block.

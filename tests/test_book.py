@@ -152,9 +152,9 @@ def test_html_builds_offline_without_executing(book_html):
     assert not pages, f"no HTML page for {pages}"
     assert (html / "index.html").is_file()
     # Built without executing, a code cell has no outputs and so no
-    # figure: a {numref} to a figure cell's label is undefined here, and
-    # only here (figure_problems checks the labels against the sources;
-    # `rlteach book` resolves them).
+    # figure: a [Figure N.k](#label) link to a figure cell's label is
+    # undefined here, and only here (figure_problems checks the labels and
+    # numbers against the sources; `rlteach book` resolves them).
     figures = set(figure_labels(_pages_text()))
     bad = [
         w
@@ -189,8 +189,14 @@ def test_html_builds_offline_without_executing(book_html):
 # --------------------------------------------------------------------------
 # figures: numbered, captioned, cited by number
 
-#: {numref}`fig-x` or {numref}`Figure %s <fig-x>`
+#: {numref}`fig-x` or {numref}`Figure %s <fig-x>`: not used for figures
+#: (JupyterLab's MyST renderer, jupyterlab-myst 2.7, sees no figure made by
+#: a code cell, so it shows such a reference as its raw label with a
+#: warning)
 NUMREF = re.compile(r"\{numref\}`(?:[^`<]*<)?([^`<>]+)>?`")
+#: [Figure 7.2](#fig-x): a link both Sphinx and JupyterLab resolve; its
+#: number is written out, and figure_problems checks it is Sphinx's
+FIGREF = re.compile(r"\[Figure ([0-9.]+)\]\(#([^)\s]+)\)")
 
 
 def _pages_text() -> dict[str, str]:
@@ -203,7 +209,10 @@ def _pages_text() -> dict[str, str]:
 
 
 def _undefined_label(warning: str) -> str | None:
-    m = re.search(r"undefined label: '([^']+)'", warning)
+    m = re.search(
+        r"(?:undefined label|cross-reference target not found): '([^']+)'",
+        warning,
+    )
     return m.group(1) if m else None
 
 
@@ -232,17 +241,37 @@ def figure_labels(pages: dict[str, str]) -> list[str]:
     ]
 
 
-def figure_problems(pages: dict[str, str]) -> list[str]:
+def section_numbers(toc: Path = BOOK / "_toc.yml") -> dict[str, str]:
+    """The chapter number Sphinx gives each page of a numbered part of the
+    toc (numbering runs on across parts): ``{"01_dqn": "1", ...}``."""
+    import yaml
+
+    numbers, n = {}, 0
+    for part in yaml.safe_load(toc.read_text(encoding="utf-8"))["parts"]:
+        for chapter in part["chapters"]:
+            if part.get("numbered"):
+                n += 1
+                numbers[chapter["file"]] = str(n)
+    return numbers
+
+
+def figure_problems(
+    pages: dict[str, str], numbers: dict[str, str] | None = None
+) -> list[str]:
     """What is wrong with the figures of ``pages`` (name -> MyST text): a
     figure without a caption or whose label is not
     ``fig-<chapter>-<what>``, a label defined twice, a captioned figure in
     an "At full scale" section (drawn only once its runs are in
-    results/, so a {numref} to it would break the build), and a {numref}
-    that names no figure of the book."""
-    problems, seen = [], {}
+    results/, so a reference to it would break the build), a {numref} to
+    a figure, and a ``[Figure N.k](#label)`` link that names no figure or
+    another number than the one Sphinx gives it (``numbers``: the
+    pages' chapter numbers, :func:`section_numbers`; a page without one
+    numbers its figures 1, 2, ...)."""
+    numbers = section_numbers() if numbers is None else numbers
+    problems, seen, number = [], {}, {}
     for page, text in pages.items():
         slug = re.sub(r"^\d+_", "", page).replace("_", "-")
-        for section, figure in _figure_cells(text):
+        for k, (section, figure) in enumerate(_figure_cells(text), 1):
             name = str(figure.get("name", ""))
             if not re.fullmatch(rf"fig-{slug}-[a-z0-9]+(-[a-z0-9]+)*", name):
                 problems.append(
@@ -256,6 +285,8 @@ def figure_problems(pages: dict[str, str]) -> list[str]:
                     "drawn only when its runs exist"
                 )
             seen.setdefault(name, []).append(page)
+            prefix = numbers.get(page)
+            number.setdefault(name, f"{prefix}.{k}" if prefix else str(k))
     for name, where in seen.items():
         if len(where) > 1:
             problems.append(
@@ -264,14 +295,29 @@ def figure_problems(pages: dict[str, str]) -> list[str]:
             )
     for page, text in pages.items():
         for label in NUMREF.findall(text):
+            if label.startswith("fig-") or label in seen:
+                problems.append(
+                    f"{page}: {{numref}}`{label}`: write "
+                    f"[Figure {number.get(label, 'N.k')}](#{label}) "
+                    "(JupyterLab does not resolve a {numref} to a figure)"
+                )
+        for written, label in FIGREF.findall(text):
             if label not in seen:
-                problems.append(f"{page}: {{numref}}`{label}` names no figure")
+                problems.append(
+                    f"{page}: [Figure {written}](#{label}) names no figure"
+                )
+            elif written != number[label]:
+                problems.append(
+                    f"{page}: [Figure {written}](#{label}) is Figure "
+                    f"{number[label]} in the book"
+                )
     return problems
 
 
-def test_every_numref_names_a_figure_of_the_book():
-    """Labels are unique, every figure has a caption, and every {numref}
-    names one of them."""
+def test_every_figure_reference_names_a_figure_by_its_number():
+    """Labels are unique, every figure has a caption, and every
+    ``[Figure N.k](#label)`` names one of them by the number Sphinx gives
+    it."""
     pages = _pages_text()
     assert len(figure_labels(pages)) >= 14  # at least one per chapter
     problems = figure_problems(pages)
@@ -286,9 +332,22 @@ def test_figure_problems_finds_what_is_wrong():
             "plt.show()\n```\n"
         )
 
-    good = HEADER + "# Demo\n\n" + cell("fig-demo-curve", "A curve.")
-    assert figure_problems({"01_demo": good}) == []
-    cited = good + "\n{numref}`fig-demo-curve` and {numref}`fig-demo-typo`.\n"
+    numbers = {"01_demo": "1", "02_other": "2"}
+    good = (
+        HEADER
+        + "# Demo\n\n"
+        + cell("fig-demo-intro", "First.")
+        + cell("fig-demo-curve", "A curve.")
+        + "\n[Figure 1.2](#fig-demo-curve) is the curve.\n"
+    )
+    assert figure_problems({"01_demo": good}, numbers) == []
+    # an unnumbered page (an appendix) numbers its figures 1, 2, ...
+    appendix = good.replace("Figure 1.2", "Figure 2")
+    assert figure_problems({"demo": appendix}, {}) == []
+    cited = good + (
+        "\n[Figure 1.1](#fig-demo-curve), [Figure 1.3](#fig-demo-typo) "
+        "and {numref}`fig-demo-intro`.\n"
+    )
     problems = figure_problems(
         {
             "01_demo": cited,
@@ -298,7 +357,8 @@ def test_figure_problems_finds_what_is_wrong():
             + cell("fig-demo-curve", "Again.")
             + "\n## At full scale\n\n"
             + cell("fig-other-b", "Pending runs."),
-        }
+        },
+        numbers,
     )
     assert problems == [
         "02_other: figure fig-other-a has no caption",
@@ -306,7 +366,11 @@ def test_figure_problems_finds_what_is_wrong():
         "02_other: figure fig-other-b is in the section 'At full scale', "
         "drawn only when its runs exist",
         "figure label fig-demo-curve is defined 2 times (01_demo, 02_other)",
-        "01_demo: {numref}`fig-demo-typo` names no figure",
+        "01_demo: {numref}`fig-demo-intro`: write [Figure 1.1]"
+        "(#fig-demo-intro) (JupyterLab does not resolve a {numref} to a "
+        "figure)",
+        "01_demo: [Figure 1.1](#fig-demo-curve) is Figure 1.2 in the book",
+        "01_demo: [Figure 1.3](#fig-demo-typo) names no figure",
     ]
 
 

@@ -202,6 +202,14 @@ def test_a_chapter_opens_runs_and_saves_unchanged_in_jupyterlab(lab_server):
                     has_text=re.compile(r"^Run All Cells$"),
                 ).click()
                 _wait_idle(page, base, token, RUN_BUDGET_S)
+                # figure references are links with their numbers, never a
+                # raw label (a {numref} to a code cell's figure shows one)
+                links = panel.locator(".jp-MarkdownCell .myst a")
+                texts = links.all_inner_texts()
+                assert "Figure 4.1" in texts, texts
+                prose = "\n".join(myst.all_inner_texts())
+                raw = re.findall(r"\bfig-[a-z]+-[a-z0-9-]+", prose)
+                assert not raw, f"raw figure labels in the page: {raw}"
                 page.screenshot(path=str(shots / "lab-run.png"))
                 errors = panel.locator(
                     '[data-mime-type="application/vnd.jupyter.stderr"]'
