@@ -315,6 +315,137 @@ def configuration_table(
     return "\n".join(lines)
 
 
+def run_finals(runs: Sequence[Path], at: int | None = None) -> list[float]:
+    """Each run's final return (:func:`final_return`): the mean evaluation
+    over the last 10% of its budget or, with ``at``, of its first ``at``
+    steps (the prefix of a longer run, read as a run of that budget)."""
+    out = []
+    for run in runs:
+        steps, means = read_evaluations(Path(run) / "log.csv")
+        config = json.loads((Path(run) / "config.json").read_text())
+        budget = int(config["total_steps"]) if at is None else int(at)
+        if at is not None and not (steps and steps[-1] >= at):
+            raise RLTeachError(
+                f"{run}: its evaluations end before step {at:,}"
+            )
+        kept = [
+            (s, m) for s, m in zip(steps, means, strict=True) if s <= budget
+        ]
+        value = final_return(
+            [s for s, _ in kept], [m for _, m in kept], budget
+        )
+        if value is not None:
+            out.append(value)
+    return out
+
+
+#: what a claim says about configuration A against B, and how the 95%
+#: interval of mean(A) - mean(B) decides it (``margin``: a fraction of
+#: |mean(B)|, the size of a difference that counts as "little")
+CLAIM_KINDS = {
+    "greater": "A beats B: confirmed if the interval is above 0, "
+    "contradicted if below",
+    "at_least": "A matches or beats B: contradicted if the interval is "
+    "below 0, confirmed if it is above -margin",
+    "similar": "A changes little from B: confirmed if the interval lies "
+    "within +-margin, contradicted if it lies outside it",
+}
+
+
+def welch_interval(
+    a: Sequence[float], b: Sequence[float], ci: float = 0.95
+) -> tuple[float, float]:
+    r"""Welch's ``ci`` interval of :math:`\bar a - \bar b` (unequal
+    variances, Welch-Satterthwaite degrees of freedom). With three seeds a
+    side it is wide, as it should be: a bootstrap of three values
+    understates the spread."""
+    from scipy import stats
+
+    require(
+        len(a) >= 2 and len(b) >= 2,
+        f"an interval needs two seeds a side, got {len(a)} and {len(b)}",
+    )
+    x, y = np.asarray(a, float), np.asarray(b, float)
+    va, vb = x.var(ddof=1) / len(x), y.var(ddof=1) / len(y)
+    d = float(x.mean() - y.mean())
+    if va + vb == 0:
+        return d, d
+    df = (va + vb) ** 2 / (va**2 / (len(x) - 1) + vb**2 / (len(y) - 1))
+    half = float(stats.t.ppf(0.5 + ci / 2, df)) * math.sqrt(va + vb)
+    return d - half, d + half
+
+
+def verdict(
+    a: Sequence[float],
+    b: Sequence[float],
+    kind: str = "greater",
+    margin: float = 0.1,
+) -> dict[str, Any]:
+    """Decide a claim about final returns ``a`` (configuration A, one per
+    seed) against ``b`` (:data:`CLAIM_KINDS`): ``{"verdict": "confirmed"
+    | "contradicted" | "inconclusive", "difference", "interval",
+    "margin", "why"}``."""
+    require(kind in CLAIM_KINDS, f"unknown claim kind {kind!r}")
+    require(margin >= 0, f"margin must be >= 0, got {margin}")
+    out: dict[str, Any] = {"difference": None, "interval": None}
+    if len(a) < 2 or len(b) < 2:
+        out.update(
+            verdict="inconclusive",
+            why=f"{len(a)} and {len(b)} seeds: an interval needs two a side",
+        )
+        return out
+    lo, hi = welch_interval(a, b)
+    m = margin * abs(float(np.mean(b)))
+    out.update(
+        difference=float(np.mean(a) - np.mean(b)),
+        interval=(lo, hi),
+        margin=m,
+    )
+    if kind == "greater":
+        v = "confirmed" if lo > 0 else "contradicted" if hi < 0 else None
+        why = "the interval contains 0"
+    elif kind == "at_least":
+        v = "contradicted" if hi < 0 else "confirmed" if lo > -m else None
+        why = f"the interval reaches below -{m:,.0f} and above 0"
+    else:
+        inside = -m <= lo and hi <= m
+        outside = lo > m or hi < -m
+        v = "confirmed" if inside else "contradicted" if outside else None
+        why = f"the interval overlaps +-{m:,.0f} without lying inside it"
+    out.update(verdict=v or "inconclusive", why="" if v else why)
+    return out
+
+
+def verdict_row(
+    claim: str,
+    a: Sequence[float],
+    b: Sequence[float],
+    kind: str = "greater",
+    margin: float = 0.1,
+    budget: int | None = None,
+) -> str:
+    """One Markdown table row: the claim, the seeds, the difference with
+    its 95% interval, and the verdict (:func:`verdict`)."""
+    v = verdict(a, b, kind, margin)
+    steps = f"{budget:,}" if budget else "-"
+    if v["interval"] is None:
+        diff = "-"
+    else:
+        lo, hi = v["interval"]
+        diff = f"{v['difference']:+,.0f} [{lo:+,.0f}, {hi:+,.0f}]"
+    why = f" ({v['why']})" if v["why"] else ""
+    return (
+        f"| {claim} | {steps} | {len(a)} vs {len(b)} | {diff} | "
+        f"**{v['verdict']}**{why} |"
+    )
+
+
+VERDICT_HEAD = (
+    "| claim | steps | seeds (A vs B) | mean(A) - mean(B) [95% Welch "
+    "interval] | verdict |\n| --- | ---: | --- | --- | --- |"
+)
+
+
 @functools.cache
 def _sweep_entries() -> dict[str, tuple[str, list]]:
     """entry name -> (sweep file name, its runs), over experiments/."""

@@ -181,3 +181,71 @@ def test_budget_title_states_steps_and_seeds(tmp_path):
     assert (
         results.budget_title("X", {"a": runs[:1]}) == "X, 1,000 steps, 1 seed"
     )
+
+
+# -- verdicts on the seed's claims ----------------------------------------
+
+
+def test_welch_interval_by_hand_and_against_scipy():
+    # b has no spread: df = n_a - 1 = 2, se = sqrt(1/3), t(0.975, 2) = 4.303
+    lo, hi = results.welch_interval([1.0, 2.0, 3.0], [0.0, 0.0, 0.0])
+    half = 4.302652729911275 * (1 / 3) ** 0.5
+    assert (lo, hi) == pytest.approx((2 - half, 2 + half))
+    from scipy import stats
+
+    rng = np.random.default_rng(3)
+    for na, nb in ((3, 3), (2, 5), (6, 4)):
+        a = rng.normal(10, 3, na)
+        b = rng.normal(8, 1, nb)
+        ref = stats.ttest_ind(a, b, equal_var=False).confidence_interval(0.95)
+        got = results.welch_interval(a, b)
+        assert got == pytest.approx((ref.low, ref.high))
+    with pytest.raises(RLTeachError, match="two seeds a side"):
+        results.welch_interval([1.0], [1.0, 2.0])
+
+
+@pytest.mark.parametrize(
+    "a, b, kind, expected",
+    [
+        ([10, 11, 12], [0, 1, 2], "greater", "confirmed"),
+        ([0, 1, 2], [10, 11, 12], "greater", "contradicted"),
+        ([0, 5, 10], [2, 4, 6], "greater", "inconclusive"),
+        # matches within 10% of B (100): confirmed; clearly below: not
+        ([99, 100, 101], [100, 101, 99], "at_least", "confirmed"),
+        ([60, 61, 59], [100, 101, 99], "at_least", "contradicted"),
+        ([50, 100, 150], [100, 101, 99], "at_least", "inconclusive"),
+        ([100, 101, 99], [100, 102, 98], "similar", "confirmed"),
+        ([150, 151, 149], [100, 102, 98], "similar", "contradicted"),
+        ([80, 100, 120], [100, 102, 98], "similar", "inconclusive"),
+    ],
+)
+def test_verdict_reads_the_interval(a, b, kind, expected):
+    v = results.verdict(a, b, kind, margin=0.1)
+    assert v["verdict"] == expected, v
+    assert v["difference"] == pytest.approx(np.mean(a) - np.mean(b))
+    assert bool(v["why"]) == (expected == "inconclusive")
+
+
+def test_one_seed_gives_no_verdict_and_the_row_says_why():
+    v = results.verdict([3000.0], [1000.0, 1100.0])
+    assert v["verdict"] == "inconclusive" and v["interval"] is None
+    row = results.verdict_row("SAC beats DDPG", [3000.0], [1000.0, 1100.0])
+    assert row.startswith("| SAC beats DDPG | - | 1 vs 2 | - |")
+    assert "**inconclusive** (1 and 2 seeds" in row
+    with pytest.raises(RLTeachError, match="unknown claim kind"):
+        results.verdict([1, 2], [1, 2], kind="better")
+
+
+def test_run_finals_reads_a_prefix_as_a_shorter_budget(tmp_path):
+    folder = tmp_path / "run"
+    folder.mkdir()
+    (folder / "config.json").write_text(json.dumps({"total_steps": 1000}))
+    rows = ["step,episode,episode_return,eval_mean"]
+    rows += [f"{s},{s // 100},,{s / 10}" for s in range(100, 1001, 100)]
+    (folder / "log.csv").write_text("\n".join(rows) + "\n")
+    # the full budget: evaluations at or after step 900 (90 and 100)
+    assert results.run_finals([folder]) == [pytest.approx(95.0)]
+    # the first 500 steps as a 500-step run: steps 450..500, so 50 only
+    assert results.run_finals([folder], at=500) == [pytest.approx(50.0)]
+    with pytest.raises(RLTeachError, match="end before step 2,000"):
+        results.run_finals([folder], at=2000)
