@@ -47,10 +47,12 @@ ALGO_MODULES = {
     "sac": "rlteach.agents.sac",
     "ddpg": "rlteach.agents.ddpg",
     "td3": "rlteach.agents.ddpg",
+    # Stable-Baselines3's SAC with the same config: the control run
+    "sb3-sac": "rlteach.agents.sb3_sac",
 }
 ENTRY_KEYS = {
     "name": "run name without the seed: runs are <name>-s<seed>",
-    "algo": "dqn, sac, ddpg or td3",
+    "algo": "dqn, sac, ddpg, td3 or sb3-sac (SB3's SAC, the control)",
     "env": "Gymnasium id (DQN presets set their own)",
     "preset": "the agent's preset",
     "variant": "DQN variant (nature, double, ..., rainbow)",
@@ -446,16 +448,21 @@ def estimate(spec: RunSpec, results: Path) -> Cost:
             replay_gb = cfg.buffer_size * (8 * obs + 16) / GB
     else:
         rows = _bench(results, "sac").get("rows", [])
+        case, fallback = (
+            ("SB3 SAC", 7.13)
+            if spec.algo == "sb3-sac"
+            else ("rlteach SAC", 5.55)
+        )
         ms = next(
             (
                 float(r["cpu_ms_per_step"])
                 for r in rows
-                if r.get("case") == "rlteach SAC"
+                if r.get("case") == case
             ),
-            5.55,
+            fallback,
         )
         ms *= cfg.gradient_steps / cfg.train_freq
-        basis = "SAC seed preset, Hopper-v5"
+        basis = f"{case}, seed preset, Hopper-v5"
         obs, act = _dims(cfg.env_id)
         replay_gb = cfg.buffer_size * (8 * obs + 4 * act + 6) / GB
     memory = spec.memory_gb or round(base_gb + replay_gb, 1)

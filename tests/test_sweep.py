@@ -10,6 +10,7 @@ from __future__ import annotations
 import ast
 import builtins
 import csv
+import dataclasses
 import json
 import os
 import re
@@ -59,12 +60,23 @@ def test_seed_sweep_files_validate_and_cover_the_seed_grid():
     assert {s.env for s in sac} == {"Hopper-v5", "Ant-v5", "HalfCheetah-v5"}
     alphas = {s.config().alpha for s in sac if s.algo == "sac"}
     assert alphas == {0.05, 0.2, 0.5, "auto"}
-    assert {s.algo for s in sac} == {"sac", "ddpg", "td3"}
-    # 3 seeds at 1M steps for the main comparison, 300k for the questions
+    assert {s.algo for s in sac} == {"sac", "ddpg", "td3", "sb3-sac"}
+    # 3 seeds at 1M steps for the main comparison (4 algorithms x 3 tasks,
+    # and the batch-256 Ant control), 300k for the questions and for the
+    # SB3 control on Hopper, which trains with the seed preset's values
     main = [s for s in sac if s.budget == 1_000_000]
-    assert {s.seed for s in main} == {0, 1, 2} and len(main) == 4 * 3 * 3
+    assert {s.seed for s in main} == {0, 1, 2}
+    assert len(main) == (4 * 3 + 1) * 3
+    assert {s.config().batch_size for s in main} == {32, 256}
     questions = [s for s in sac if s.budget == 300_000]
     assert questions and all(s.env == "Hopper-v5" for s in questions)
+    control = [s for s in sac if s.algo == "sb3-sac"]
+    assert [s.seed for s in control] == [0, 1, 2]
+    assert control[0].config() == dataclasses.replace(
+        next(s for s in sac if s.name == "sac-hopper-auto-s0").config(),
+        total_steps=300_000,
+        run_dir="results/sb3-sac-hopper-auto-s0",
+    )
 
 
 def _full_scale_cells(text: str) -> list[str]:

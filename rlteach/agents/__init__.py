@@ -14,6 +14,8 @@ AGENT_MODULES = {
     "sac": "rlteach.agents.sac",
     "ddpg": "rlteach.agents.ddpg",
     "td3": "rlteach.agents.ddpg",
+    # Stable-Baselines3's SAC, the same-settings control (its actor only)
+    "sb3-sac": "rlteach.agents.sb3_sac",
 }
 
 
