@@ -22,14 +22,17 @@ TRAINABLE = {
     "sac": ("rlteach.agents.sac", "SACConfig"),
     "ddpg": ("rlteach.agents.ddpg", "DDPGConfig"),
     "td3": ("rlteach.agents.ddpg", "DDPGConfig"),
+    # Stable-Baselines3's SAC from the same config: the control run
+    "sb3-sac": ("rlteach.agents.sb3_sac", "SACConfig"),
 }
 
 USAGE = """\
 rlteach <command> [options]
 
 commands:
-  train ALGO     train an agent (ALGO: dqn, sac, ddpg, td3); every config
-                 field is a flag: `rlteach train dqn --help` lists them
+  train ALGO     train an agent (ALGO: dqn, sac, ddpg, td3, or sb3-sac:
+                 Stable-Baselines3's SAC from the same config, the control);
+                 every config field is a flag: `rlteach train dqn --help`
   eval PATH      evaluate a run folder or checkpoint
   plot RUN...    plot learning curves of run folders to a PNG
   render PATH    write a video of a run folder, checkpoint or `random`
@@ -70,10 +73,17 @@ def _pop_option(args: list[str], name: str) -> tuple[str | None, list[str]]:
     return value, out
 
 
+def _default_run_dir(module, algo: str, cfg) -> str:
+    """Where ``rlteach train ALGO`` writes without --run-dir."""
+    if algo == "sb3-sac":
+        return str(module.default_run_dir(module.ALGO, cfg))
+    return str(cfg.default_run_dir())
+
+
 def cmd_train(argv: list[str]) -> int:
     if not argv or argv[0] in ("-h", "--help"):
         print(
-            "usage: rlteach train {dqn,sac,ddpg,td3} [--preset NAME] "
+            "usage: rlteach train {dqn,sac,ddpg,td3,sb3-sac} [--preset NAME] "
             "[--variant NAME] [--env ID] [--seeds 0,1,2 | 0-7] "
             "[--resume | --overwrite] "
             "[config flags]\n"
@@ -96,6 +106,11 @@ def cmd_train(argv: list[str]) -> int:
         from rlteach.training.batched import parse_seeds
 
         seeds = parse_seeds(seeds_text)
+        if algo == "sb3-sac":
+            raise RLTeachError(
+                "--seeds: the SB3 control trains one seed per process; "
+                "pass --seed"
+            )
     resume = "--resume" in rest
     overwrite = "--overwrite" in rest
     rest = [a for a in rest if a not in ("--resume", "--overwrite")]
@@ -124,7 +139,7 @@ def cmd_train(argv: list[str]) -> int:
             "the run in its folder), --overwrite (replace it) and --seeds "
             "(K seeds in one process, e.g. 0,1,2 or 0-7) are also "
             "accepted. With these settings --run-dir defaults to "
-            f"{default.default_run_dir()} (it follows the "
+            f"{_default_run_dir(module, algo, default)} (it follows the "
             + ("env, variant and " if algo == "dqn" else "env and ")
             + "seed you pass)."
         ),

@@ -101,3 +101,26 @@ def test_settings_sb3_cannot_match_are_refused(tmp_path, overrides, message):
 def test_a_control_run_does_not_resume(tmp_path):
     with pytest.raises(RLTeachError, match="cannot resume"):
         sb3_sac.train(tiny(tmp_path / "run"), resume=True)
+
+
+def test_the_cli_trains_the_control_and_refuses_what_it_lacks(
+    tmp_path, capsys
+):
+    from rlteach import cli
+
+    run = tmp_path / "run"
+    argv = ["train", "sb3-sac", "--env", "Pendulum-v1", "--run-dir", str(run)]
+    assert cli.main(argv + ["--seeds", "0,1"]) == 2
+    assert "one seed per process" in capsys.readouterr().err
+    assert cli.main(argv + ["--noisy"]) == 2
+    err = capsys.readouterr().err
+    assert "no noisy=True" in err and "Traceback" not in err
+    assert not run.exists()
+    tiny_flags = [
+        "--total-steps", "400", "--learning-starts", "200",
+        "--buffer-size", "1000", "--eval-every-episodes", "1",
+        "--eval-episodes", "1", "--no-progress", "--threads", "1",
+    ]  # fmt: skip
+    assert cli.main(argv + tiny_flags) == 0
+    assert "run folder:" in capsys.readouterr().out
+    assert results.summary(run)["state"] == "complete"
