@@ -383,11 +383,14 @@ def verdict(
 ) -> dict[str, Any]:
     """Decide a claim about final returns ``a`` (configuration A, one per
     seed) against ``b`` (:data:`CLAIM_KINDS`): ``{"verdict": "confirmed"
-    | "contradicted" | "inconclusive", "difference", "interval",
-    "margin", "why"}``."""
+    | "contradicted" | "inconclusive" | "pending" (no run of a side),
+    "difference", "interval", "margin", "why"}``."""
     require(kind in CLAIM_KINDS, f"unknown claim kind {kind!r}")
     require(margin >= 0, f"margin must be >= 0, got {margin}")
     out: dict[str, Any] = {"difference": None, "interval": None}
+    if not a or not b:
+        out.update(verdict="pending", why="no complete run of A or B yet")
+        return out
     if len(a) < 2 or len(b) < 2:
         out.update(
             verdict="inconclusive",
@@ -472,6 +475,136 @@ def sweep_entry(entry: str) -> tuple[str, list]:
     return entries[entry]
 
 
+def complete_runs(entry: str) -> list[Path]:
+    """The folders of sweep ``entry``'s complete runs (``log.csv`` and
+    ``checkpoints/final.pt``) in ``results/``, by seed; quiet."""
+    from rlteach import book
+
+    _, specs = sweep_entry(entry)
+    folders = [book.results_path(spec.name) for spec in specs]
+    return [
+        f
+        for f in folders
+        if (f / "log.csv").is_file()
+        and (f / "checkpoints" / "final.pt").is_file()
+    ]
+
+
+def claims_table(claims: Sequence[Sequence[Any]]) -> str:
+    """Markdown: a verdict (:func:`verdict_row`) for each claim
+    ``(text, entry_a, entry_b, kind, at)``: the final returns of the
+    complete runs of sweep entries A and B, read at ``at`` steps (None:
+    each run's budget; a longer run is read as its first ``at`` steps)."""
+    lines = [VERDICT_HEAD]
+    for text, entry_a, entry_b, kind, at in claims:
+        a, b = complete_runs(entry_a), complete_runs(entry_b)
+        budget = at
+        if budget is None and (a or b):
+            config = json.loads(((a or b)[0] / "config.json").read_text())
+            budget = int(config["total_steps"])
+        lines.append(
+            verdict_row(
+                f"{text} (`{entry_a}` vs `{entry_b}`)",
+                run_finals(a, at=at),
+                run_finals(b, at=at),
+                kind,
+                budget=budget,
+            )
+        )
+    return "\n".join(lines)
+
+
+def _claims() -> list[tuple[str, str, str, str, str, int | None]]:
+    out = [
+        (
+            "09",
+            f"all5 with 2-step returns beats {name} on Pong",
+            "dqn-pong-all5-2step",
+            f"dqn-pong-{variant}",
+            "greater",
+            None,
+        )
+        for variant, name in (
+            ("double", "Double DQN"),
+            ("dueling", "Dueling DQN"),
+            ("noisy", "Noisy DQN"),
+            ("per", "DQN with PER"),
+            ("nstep-2", "2-step DQN"),
+        )
+    ]
+    for task in ("Hopper", "Ant", "HalfCheetah"):
+        for tag, alpha in (("auto", "learned alpha"), ("fixed02", "0.2")):
+            out.append(
+                (
+                    "11",
+                    f"SAC ({alpha}) beats DDPG on {task}",
+                    f"sac-{task.lower()}-{tag}",
+                    f"ddpg-{task.lower()}",
+                    "greater",
+                    None,
+                )
+            )
+    for tag, alpha in (("fixed005", "0.05"), ("fixed05", "0.5")):
+        out.append(
+            (
+                "12",
+                f"alpha = 0.2 beats alpha = {alpha} on Hopper",
+                "sac-hopper-fixed02",
+                f"sac-hopper-{tag}",
+                "greater",
+                300_000,
+            )
+        )
+    for tag, alpha in (
+        ("fixed005", "0.05"),
+        ("fixed02", "0.2"),
+        ("fixed05", "0.5"),
+    ):
+        out.append(
+            (
+                "12",
+                f"the learned alpha matches or beats alpha = {alpha} on "
+                "Hopper",
+                "sac-hopper-auto",
+                f"sac-hopper-{tag}",
+                "at_least",
+                300_000,
+            )
+        )
+    hopper = "sac-hopper-fixed02"
+    out += [
+        ("14", "noisy nets change little (alpha = 0.2, Hopper)",
+         f"{hopper}-noisy", hopper, "similar", 300_000),
+        ("14", "noisy nets change little (learned alpha, Hopper)",
+         "sac-hopper-auto-noisy", "sac-hopper-auto", "similar", 300_000),
+        ("14", "the naive 3-step return hurts SAC (Hopper)", hopper,
+         f"{hopper}-nstep3", "greater", 300_000),
+        ("14", "soft beats hard target updates for SAC (Hopper)", hopper,
+         f"{hopper}-hard", "greater", 300_000),
+        ("14", "hard beats soft target updates for DQN on Pong",
+         "dqn-pong-nature", "dqn-pong-nature-soft", "greater", None),
+        ("14", "hard beats soft target updates for DQN on Boxing",
+         "dqn-boxing-nature", "dqn-boxing-nature-soft", "greater", None),
+    ]  # fmt: skip
+    return out
+
+
+#: The seed's claims, each decided by the final returns of two sweep
+#: entries: ``(chapter, claim, entry A, entry B, kind, steps)`` with
+#: ``kind`` one of :data:`CLAIM_KINDS` and ``steps`` the step at which
+#: both are read (None: their budget).
+SEED_CLAIMS = _claims()
+
+
+def seed_claims(chapter: str | None = None) -> str:
+    """Markdown: the verdicts on the seed's claims of ``chapter`` ("11";
+    all with None), from the runs in ``results/``
+    (:func:`claims_table`)."""
+    chosen = [c[1:] for c in SEED_CLAIMS if chapter in (None, c[0])]
+    require(bool(chosen), f"no claim of the seed belongs to {chapter!r}")
+    return claims_table(chosen)
+
+
 def full_scale(entry: str, what: str = "") -> list[Path]:
     """The complete runs of sweep ``entry`` in ``results/``, by seed.
 
@@ -481,13 +614,7 @@ def full_scale(entry: str, what: str = "") -> list[Path]:
     from rlteach import book, sweep
 
     file, specs = sweep_entry(entry)
-    folders = [book.results_path(spec.name) for spec in specs]
-    done = [
-        f
-        for f in folders
-        if (f / "log.csv").is_file()
-        and (f / "checkpoints" / "final.pt").is_file()
-    ]
+    done = complete_runs(entry)
     if not done:
         cost = sweep.estimate(specs[0], results_root())
         seeds = ", ".join(str(s.seed) for s in specs)

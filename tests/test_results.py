@@ -249,3 +249,74 @@ def test_run_finals_reads_a_prefix_as_a_shorter_budget(tmp_path):
     assert results.run_finals([folder], at=500) == [pytest.approx(50.0)]
     with pytest.raises(RLTeachError, match="end before step 2,000"):
         results.run_finals([folder], at=2000)
+
+
+def test_claims_table_reads_entries_at_a_step_and_says_pending(
+    monkeypatch, tmp_path
+):
+    from rlteach import book
+
+    monkeypatch.setattr(
+        book, "results_path", lambda *parts, **_: tmp_path.joinpath(*parts)
+    )
+
+    def fake(name, budget, level):
+        folder = tmp_path / name
+        (folder / "checkpoints").mkdir(parents=True)
+        (folder / "checkpoints" / "final.pt").write_bytes(b"")
+        (folder / "config.json").write_text(
+            json.dumps({"total_steps": budget})
+        )
+        rows = ["step,episode,episode_return,eval_mean"]
+        # the return climbs to `level` at 300k and stays there
+        for s in range(30_000, budget + 1, 30_000):
+            rows.append(f"{s},{s // 1000},,{level * min(s, 300_000) / 3e5}")
+        (folder / "log.csv").write_text("\n".join(rows) + "\n")
+
+    for seed, noise in enumerate((-10, 0, 10)):
+        fake(f"sac-hopper-fixed02-s{seed}", 1_000_000, 2_000 + noise)
+        fake(f"sac-hopper-fixed005-s{seed}", 300_000, 1_000 + noise)
+    table = results.claims_table(
+        [
+            (
+                "0.2 beats 0.05",
+                "sac-hopper-fixed02",
+                "sac-hopper-fixed005",
+                "greater",
+                300_000,
+            ),
+            (
+                "0.2 beats 0.5",
+                "sac-hopper-fixed02",
+                "sac-hopper-fixed05",
+                "greater",
+                300_000,
+            ),
+        ]
+    )
+    lines = table.splitlines()
+    assert lines[0] == results.VERDICT_HEAD.splitlines()[0]
+    # at 300k the 1M runs are read as their prefix: the evaluations at
+    # 270k and 300k, (1,800 + 2,000) / 2 against (900 + 1,000) / 2
+    assert "| 300,000 | 3 vs 3 | +950 [" in lines[2]
+    assert lines[2].endswith("**confirmed** |")
+    assert lines[3].endswith("**pending** (no complete run of A or B yet) |")
+
+
+def test_every_seed_claim_names_two_sweep_entries_and_its_chapter():
+    from pathlib import Path
+
+    book = Path(__file__).resolve().parents[1] / "book"
+    chapters = {c[0] for c in results.SEED_CLAIMS}
+    assert chapters == {"09", "11", "12", "14"}
+    for _chapter, claim, a, b, kind, at in results.SEED_CLAIMS:
+        assert kind in results.CLAIM_KINDS, claim
+        for entry in (a, b):
+            results.sweep_entry(entry)  # raises for a made-up entry
+        assert at in (None, 300_000)
+    for chapter in chapters:
+        (page,) = book.glob(f"{chapter}_*.md")
+        assert f'results.seed_claims("{chapter}")' in page.read_text()
+    assert "results.seed_claims()" in (book / "results.md").read_text()
+    with pytest.raises(RLTeachError, match="no claim"):
+        results.seed_claims("02")
