@@ -381,7 +381,16 @@ def _bench(results: Path, name: str) -> dict:
     return {}
 
 
-_OBS_DIMS: dict[str, tuple[int, int]] = {}
+#: (observation size, action size) of the seed's MuJoCo tasks, known so
+#: that an estimate builds no env: compiling Ant-v5's model makes MuJoCo
+#: print a deprecation warning on stderr, into the book's page (the
+#: values are checked against the real envs in tests/test_sweep.py)
+KNOWN_DIMS: dict[str, tuple[int, int]] = {
+    "Hopper-v5": (11, 3),
+    "HalfCheetah-v5": (17, 6),
+    "Ant-v5": (105, 8),
+}
+_OBS_DIMS: dict[str, tuple[int, int]] = dict(KNOWN_DIMS)
 
 
 def _dims(env_id: str) -> tuple[int, int]:

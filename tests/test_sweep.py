@@ -596,3 +596,13 @@ def test_seeds_per_process_passes_seeds_to_a_batched_train(
         assert saved["seed"] == spec.seed
     # done runs are skipped: a second call trains nothing
     assert sweep.train_group(specs, tmp_path) == out and len(calls) == 1
+
+
+def test_the_known_task_sizes_are_the_envs_own():
+    from rlteach.envs.make import make_env
+
+    for env_id, dims in sweep.KNOWN_DIMS.items():
+        env = make_env(env_id, seed=0)
+        got = (env.observation_space.shape[0], env.action_space.shape[0])
+        env.close()
+        assert got == dims, env_id
