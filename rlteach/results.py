@@ -498,10 +498,7 @@ def claims_table(claims: Sequence[Sequence[Any]]) -> str:
     lines = [VERDICT_HEAD]
     for text, entry_a, entry_b, kind, at in claims:
         a, b = complete_runs(entry_a), complete_runs(entry_b)
-        budget = at
-        if budget is None and (a or b):
-            config = json.loads(((a or b)[0] / "config.json").read_text())
-            budget = int(config["total_steps"])
+        budget = at if at is not None else sweep_entry(entry_a)[1][0].budget
         lines.append(
             verdict_row(
                 f"{text} (`{entry_a}` vs `{entry_b}`)",
