@@ -530,7 +530,10 @@ def _claims() -> list[tuple[str, str, str, str, str, int | None]]:
         )
     ]
     for task in ("Hopper", "Ant", "HalfCheetah"):
-        for tag, alpha in (("auto", "learned alpha"), ("fixed02", "0.2")):
+        for tag, alpha in (
+            ("auto", "learned alpha"),
+            ("fixed02", "alpha = 0.2"),
+        ):
             out.append(
                 (
                     "11",
