@@ -618,9 +618,10 @@ def full_scale(entry: str, what: str = "") -> list[Path]:
     if not done:
         cost = sweep.estimate(specs[0], results_root())
         seeds = ", ".join(str(s.seed) for s in specs)
+        seeds = f"seed{'s' if len(specs) > 1 else ''} {seeds}"
         book.pending(
             f"rlteach sweep experiments/{file} --only entry={entry}",
-            f"{what or entry} ({specs[0].budget:,} steps, seeds {seeds}; "
+            f"{what or entry} ({specs[0].budget:,} steps, {seeds}; "
             f"about {cost.cpu_hours:.1f} CPU-hours and "
             f"{cost.memory_gb:.1f} GB per seed)",
         )

@@ -320,3 +320,17 @@ def test_every_seed_claim_names_two_sweep_entries_and_its_chapter():
     assert "results.seed_claims()" in (book / "results.md").read_text()
     with pytest.raises(RLTeachError, match="no claim"):
         results.seed_claims("02")
+
+
+def test_a_pending_entry_states_its_seeds(monkeypatch, tmp_path):
+    from rlteach import book
+
+    said = []
+    monkeypatch.setattr(book, "pending", lambda cmd, what: said.append(what))
+    monkeypatch.setattr(
+        book, "results_path", lambda *parts, **_: tmp_path.joinpath(*parts)
+    )
+    results.full_scale("dqn-pong-nature")  # one seed
+    results.full_scale("sac-hopper-auto")  # three
+    assert "500,000 steps, seed 0;" in said[0]
+    assert "1,000,000 steps, seeds 0, 1, 2;" in said[1]
