@@ -86,9 +86,14 @@ def _full_scale_cells(text: str) -> list[str]:
     )
     if not match:
         return []
-    return re.findall(
+    cells = re.findall(
         r"```\{code-cell\}[^\n]*\n(.*?)^```", match.group(1), re.M | re.S
     )
+    # a cell's MyST options: ":tags: [...]" lines, or a "---" YAML block
+    options = re.compile(
+        r"\A(?:---\n.*?^---\n|(?::[\w-]+:[^\n]*\n)+)", re.M | re.S
+    )
+    return [options.sub("", cell, count=1) for cell in cells]
 
 
 def chapter_run_names(
