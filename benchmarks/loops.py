@@ -82,31 +82,14 @@ def rlteach_sac(size: LoopSize, seed: int, threads: int) -> dict:
 def sb3_sac(size: LoopSize, seed: int, threads: int) -> dict:
     """SB3's SAC with the same preset values on the same env."""
     require_sb3()
-    from stable_baselines3 import SAC
-
+    from rlteach.agents import sb3_sac
     from rlteach.envs import make_env
 
     common.set_threads(threads)
     with common.scratch_dir() as tmp:
         cfg = sac_config(size, seed, threads, str(tmp))
     env = common.step_clock_env(make_env(SAC_ENV, seed=seed))
-    model = SAC(
-        "MlpPolicy",
-        env,
-        learning_rate=cfg.lr,
-        buffer_size=cfg.buffer_size,
-        learning_starts=cfg.learning_starts,
-        batch_size=cfg.batch_size,
-        tau=cfg.tau,
-        gamma=cfg.gamma,
-        train_freq=cfg.train_freq,
-        gradient_steps=cfg.gradient_steps,
-        ent_coef=cfg.alpha,
-        policy_kwargs=dict(net_arch=list(cfg.hidden)),
-        seed=seed,
-        device="cpu",
-        verbose=0,
-    )
+    model = sb3_sac.build_model(cfg, env)
     model.learn(total_timesteps=size.total)
     env.close()
     return common.loop_rate(env, size.start, size.steps)

@@ -888,14 +888,20 @@ def load(path: str | Path, device: str = "cpu") -> SACAgent:
 
     path = checkpoint_path(path)
     ckpt = load_checkpoint(path, expected_algo=ALGO)
+    agent = agent_from_checkpoint(ckpt, device)
+    agent.load_state_dict(ckpt["agent"], path)
+    return agent
+
+
+def agent_from_checkpoint(ckpt: dict, device: str = "cpu") -> SACAgent:
+    """A fresh :class:`SACAgent` of the config and sizes a checkpoint
+    records (its weights not loaded)."""
     cfg = config_from_checkpoint(SACConfig, ckpt["config"])
     cfg = dataclasses.replace(cfg, device=device)
-    agent = SACAgent(
+    return SACAgent(
         cfg,
         int(ckpt["obs_dim"]),
         int(ckpt["act_dim"]),
         ckpt["action_low"],
         ckpt["action_high"],
     )
-    agent.load_state_dict(ckpt["agent"], path)
-    return agent

@@ -26,12 +26,11 @@ SB3 is the ``bench`` extra (``pip install -e ".[bench]"``).
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import time
 from pathlib import Path
+from typing import Any
 
-import numpy as np
 import torch
 
 from rlteach.agents.sac import (
@@ -110,6 +109,35 @@ def _sb3():
     return stable_baselines3.__version__, SAC, BaseCallback
 
 
+def build_model(cfg: SACConfig, env: Any):
+    """SB3's ``SAC`` on ``env`` with ``cfg``'s values (learning rate,
+    batch, buffer, random steps, tau, gamma, network sizes, fixed or
+    learned temperature and its target entropy); also what
+    ``rlteach bench`` times against rlteach's SAC."""
+    _, SAC, _ = _sb3()
+    auto = cfg.alpha == "auto"
+    return SAC(
+        "MlpPolicy",
+        env,
+        learning_rate=cfg.lr,
+        buffer_size=cfg.buffer_size,
+        learning_starts=cfg.learning_starts,
+        batch_size=cfg.batch_size,
+        tau=cfg.tau,
+        gamma=cfg.gamma,
+        train_freq=cfg.train_freq,
+        gradient_steps=cfg.gradient_steps,
+        ent_coef=f"auto_{cfg.alpha_init}" if auto else float(cfg.alpha),
+        target_entropy="auto"
+        if cfg.target_entropy is None
+        else float(cfg.target_entropy),
+        policy_kwargs=dict(net_arch=list(cfg.hidden)),
+        seed=cfg.seed,
+        device="cpu",
+        verbose=0,
+    )
+
+
 def rlteach_actor_state(sb3_actor: torch.nn.Module) -> dict[str, torch.Tensor]:
     r"""SB3's actor weights as the ``state_dict`` of an rlteach
     :class:`~rlteach.nets.gaussian.SquashedGaussianPolicy` of the same
@@ -156,7 +184,7 @@ def train(
     require(stop_at is None, "an SB3 control run has no stop_at")
     cfg.validate()
     check_supported(cfg)
-    version, SAC, BaseCallback = _sb3()
+    version, _, BaseCallback = _sb3()
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     streams = seed_streams(cfg.seed)
@@ -166,26 +194,7 @@ def train(
     run.create({**config_to_dict(cfg), "implementation": f"sb3 {version}"})
     log = CSVLogger(run.log_path, LOG_FIELDS)
     auto = cfg.alpha == "auto"
-    model = SAC(
-        "MlpPolicy",
-        env,
-        learning_rate=cfg.lr,
-        buffer_size=cfg.buffer_size,
-        learning_starts=cfg.learning_starts,
-        batch_size=cfg.batch_size,
-        tau=cfg.tau,
-        gamma=cfg.gamma,
-        train_freq=cfg.train_freq,
-        gradient_steps=cfg.gradient_steps,
-        ent_coef=f"auto_{cfg.alpha_init}" if auto else float(cfg.alpha),
-        target_entropy="auto"
-        if cfg.target_entropy is None
-        else float(cfg.target_entropy),
-        policy_kwargs=dict(net_arch=list(cfg.hidden)),
-        seed=cfg.seed,
-        device="cpu",
-        verbose=0,
-    )
+    model = build_model(cfg, env)
     eval_steps: list[int] = []
     eval_means: list[float] = []
     clock = {"eval": 0.0, "t0": time.perf_counter(), "episode": 0}
@@ -300,19 +309,11 @@ def load(path: str | Path, device: str = "cpu") -> SACAgent:
     (only ``act``/``policy_action`` are meaningful: the critics are
     untrained)."""
     from rlteach.agents import checkpoint_path
-    from rlteach.agents.sac import config_from_checkpoint
+    from rlteach.agents.sac import agent_from_checkpoint
 
     path = checkpoint_path(path)
     ckpt = load_checkpoint(path, expected_algo=ALGO)
-    cfg = config_from_checkpoint(SACConfig, ckpt["config"])
-    cfg = dataclasses.replace(cfg, device=device)
-    agent = SACAgent(
-        cfg,
-        int(ckpt["obs_dim"]),
-        int(ckpt["act_dim"]),
-        np.asarray(ckpt["action_low"], dtype=np.float32),
-        np.asarray(ckpt["action_high"], dtype=np.float32),
-    )
+    agent = agent_from_checkpoint(ckpt, device)
     try:
         agent.policy.load_state_dict(ckpt["policy"])
     except (RuntimeError, KeyError) as exc:
