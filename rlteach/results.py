@@ -657,8 +657,8 @@ def pending_table(root: Path | None = None) -> str:
     root = Path(root or results_root())
     lines = [
         "| sweep entry | budget | seeds to run | CPU-h per run | GB | "
-        "command |",
-        "| --- | ---: | --- | ---: | ---: | --- |",
+        "estimated from | command |",
+        "| --- | ---: | --- | ---: | ---: | --- | --- |",
     ]
     for path in sorted((repo / "experiments").glob("seed_*.toml")):
         entries: dict[str, list] = {}
@@ -671,7 +671,7 @@ def pending_table(root: Path | None = None) -> str:
             lines.append(
                 f"| `{entry}` | {specs[0].budget:,} | {seeds} | "
                 f"{cost.cpu_hours:,.1f} | {cost.memory_gb:,.1f} | "
-                f"`rlteach sweep experiments/{path.name} --only "
+                f"{cost.basis} | `rlteach sweep experiments/{path.name} --only "
                 f"entry={entry}` |"
             )
     if len(lines) == 2:

@@ -412,15 +412,56 @@ class Cost:
     basis: str
 
 
+def measured_rate(spec: RunSpec, results: Path) -> tuple[float, str] | None:
+    """Wall milliseconds per step of the complete runs in ``results/``
+    that trained like ``spec`` would: same algorithm, env and batch size,
+    one seed per process (a ``--seeds`` run shares its process among K
+    learners). Their time includes the evaluations and the env's own
+    cost, which the benchmarks leave out. None when no such run exists.
+    The runs' mean cost per step, and a line naming them.
+    """
+    cfg = spec.config()
+    costs, names = [], []
+    for run_json in sorted(Path(results).glob("*/run.json")):
+        try:
+            run = json.loads(run_json.read_text())
+            config = json.loads(
+                (run_json.parent / "config.json").read_text()
+            )
+            sps = float(run["steps_per_second"])
+        except (OSError, ValueError, KeyError, TypeError):
+            continue
+        if (
+            run.get("algo") == spec.algo
+            and config.get("env_id") == cfg.env_id
+            and config.get("batch_size") == cfg.batch_size
+            and "--seeds" not in str(run.get("command", ""))
+            and sps > 0
+        ):
+            costs.append(1000.0 / sps)
+            names.append(run_json.parent.name)
+    if not costs:
+        return None
+    ms = sum(costs) / len(costs)
+    return ms, (
+        f"measured: {', '.join(names)} ({1000 / ms:.0f} steps/s, "
+        "evaluations included)"
+    )
+
+
 def estimate(spec: RunSpec, results: Path) -> Cost:
     """CPU-hours and memory of one run from the measured costs.
 
-    Per step: the measured loop cost of ``results/bench/{sac,dqn}.json``
-    (SAC's for DDPG and TD3; DQN nature's, or rainbow's for C51
-    variants), with the gradient part divided by ``train_freq`` using
-    the parts of ``floor.json``. Memory: the replay (7,072 bytes per Atari
-    transition, ``replay.json``; float32 vectors for MuJoCo) plus the
-    process's measured base size. Evaluations are not counted.
+    Per step, where ``results/`` holds complete runs that trained the
+    same way (:func:`measured_rate`): their wall time per step,
+    evaluations included. Otherwise the measured loop cost of
+    ``results/bench/{sac,dqn}.json`` (SAC's on Hopper at batch 32 for
+    DDPG and TD3 and every task and batch; DQN nature's, or rainbow's
+    for C51 variants), with the gradient part divided by ``train_freq``
+    using the parts of ``floor.json``; evaluations are not counted
+    there. Memory: the replay (7,072 bytes per Atari transition,
+    ``replay.json``; float32 vectors for MuJoCo) plus the process's
+    measured base size.
     """
     from rlteach.envs.make import is_atari
 
@@ -444,7 +485,10 @@ def estimate(spec: RunSpec, results: Path) -> Cost:
             for k in ("env_step_ms", "act_ms", "add_ms")
         )
         ms = acting + (loop_ms - acting) / cfg.train_freq
-        basis = f"DQN {kind}, Pong, train_freq {cfg.train_freq}"
+        basis = (
+            f"benchmark: DQN {kind}, Pong, train_freq {cfg.train_freq}, "
+            "evaluations not counted"
+        )
         if is_atari(cfg.env_id):
             rows = replay.get("rows") or [{}]
             per = float(rows[0].get("bytes_per_transition", 7072.0))
@@ -471,10 +515,16 @@ def estimate(spec: RunSpec, results: Path) -> Cost:
             fallback,
         )
         ms *= cfg.gradient_steps / cfg.train_freq
-        basis = f"{case}, seed preset, Hopper-v5"
+        basis = (
+            f"benchmark: {case}, Hopper-v5, batch 32, evaluations not "
+            "counted"
+        )
         obs, act = _dims(cfg.env_id)
         replay_gb = cfg.buffer_size * (8 * obs + 4 * act + 6) / GB
     memory = spec.memory_gb or round(base_gb + replay_gb, 1)
+    measured = measured_rate(spec, results)
+    if measured is not None:
+        ms, basis = measured
     return Cost(spec.budget * ms / 1000 / 3600, memory, basis)
 
 
@@ -994,8 +1044,9 @@ def dry_run(specs: list[RunSpec], results: Path, echo=print) -> list[dict]:
         f"{len(rows)} runs: {n_done} done, "
         f"{sum(r['state'] == 'partial' for r in rows)} partial, "
         f"{sum(r['state'] == 'missing' for r in rows)} not started; "
-        f"{total:,.1f} CPU-hours left (one core per run, measured per-step "
-        "costs in results/bench/, evaluations not counted)"
+        f"{total:,.1f} CPU-hours left (one core per run; per step, the "
+        "wall time of like runs in results/, else the costs measured in "
+        "results/bench/, evaluations not counted)"
     )
     return rows
 

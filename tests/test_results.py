@@ -334,3 +334,24 @@ def test_a_pending_entry_states_its_seeds(monkeypatch, tmp_path):
     results.full_scale("sac-hopper-auto")  # three
     assert "500,000 steps, seed 0;" in said[0]
     assert "1,000,000 steps, seeds 0, 1, 2;" in said[1]
+
+
+def test_the_pending_table_says_what_each_estimate_is_from(tmp_path):
+    # nothing run: every entry is listed, estimated from the benchmarks
+    table = results.pending_table(tmp_path)
+    row = next(r for r in table.splitlines() if "`sac-hopper-auto`" in r)
+    assert "benchmark: rlteach SAC" in row
+    assert "--only entry=sac-hopper-auto`" in row
+    # a complete like run: its wall time per step is the estimate
+    for name, content in (
+        ("run.json", dict(algo="sac", steps_per_second=125.0,
+                          command="rlteach train sac --seed 0")),
+        ("config.json", dict(env_id="Hopper-v5", batch_size=32)),
+    ):
+        folder = tmp_path / "sac-hopper-auto-s0"
+        folder.mkdir(exist_ok=True)
+        (folder / name).write_text(json.dumps(content))
+    table = results.pending_table(tmp_path)
+    row = next(r for r in table.splitlines() if "`sac-hopper-auto`" in r)
+    assert "measured: sac-hopper-auto-s0 (125 steps/s" in row
+    assert "| 2.2 |" in row  # 1M steps at 8 ms

@@ -295,16 +295,19 @@ def test_only_filters_by_glob_and_repeated_keys_mean_or(tmp_path):
     assert len(kept) == 2 * len({s.entry for s in kept})
 
 
-def test_estimates_use_the_measured_costs():
+def test_estimates_use_the_measured_costs(tmp_path):
     specs = {s.name: s for p in SWEEP_FILES for s in sweep.load_sweep(p)}
-    results = ROOT / "results"
+    # no runs here: the estimates come from the benchmarks, which an
+    # empty results folder takes from the repository's results/bench
+    results = tmp_path
     boxing = sweep.estimate(specs["dqn-boxing-nature-s0"], results)
     pong = sweep.estimate(specs["dqn-pong-nature-s0"], results)
     hopper = sweep.estimate(specs["sac-hopper-auto-s0"], results)
+    assert hopper.basis.startswith("benchmark:")
     # 3M Atari transitions at the measured 7,072 bytes each, plus the base
     assert 21.2 < boxing.memory_gb < 24
     assert pong.memory_gb < 3 and hopper.memory_gb < 3
-    bench = json.loads((results / "bench" / "sac.json").read_text())
+    bench = json.loads((ROOT / "results" / "bench" / "sac.json").read_text())
     ms = next(
         r["cpu_ms_per_step"]
         for r in bench["rows"]
@@ -313,6 +316,47 @@ def test_estimates_use_the_measured_costs():
     assert hopper.cpu_hours == pytest.approx(1e6 * ms / 1000 / 3600)
     # Boxing trains every 4th step: cheaper per step than Pong
     assert boxing.cpu_hours / 5e6 < pong.cpu_hours / 5e5
+
+
+def _fake_run(root, name, algo, env_id, batch, sps, command="rlteach train"):
+    folder = root / name
+    folder.mkdir()
+    (folder / "run.json").write_text(
+        json.dumps(
+            dict(algo=algo, steps_per_second=sps, command=command)
+        )
+    )
+    (folder / "config.json").write_text(
+        json.dumps(dict(env_id=env_id, batch_size=batch))
+    )
+
+
+def test_estimates_prefer_the_wall_time_of_like_runs(tmp_path):
+    specs = {s.name: s for p in SWEEP_FILES for s in sweep.load_sweep(p)}
+    hopper = specs["sac-hopper-auto-s1"]  # 1M steps, batch 32
+    bench = sweep.estimate(hopper, tmp_path)
+    # runs that trained otherwise do not count: another env, another
+    # batch, another algorithm, K seeds sharing one process
+    _fake_run(tmp_path, "a", "sac", "Ant-v5", 32, 50.0)
+    _fake_run(tmp_path, "b", "sac", "Hopper-v5", 256, 50.0)
+    _fake_run(tmp_path, "c", "ddpg", "Hopper-v5", 32, 50.0)
+    _fake_run(tmp_path, "d", "sac", "Hopper-v5", 32, 50.0,
+              command="rlteach train sac --seeds 0,1,2")
+    assert sweep.measured_rate(hopper, tmp_path) is None
+    assert sweep.estimate(hopper, tmp_path).cpu_hours == bench.cpu_hours
+    # two like runs at 100 and 200 steps/s: their mean cost, 7.5 ms/step
+    _fake_run(tmp_path, "e", "sac", "Hopper-v5", 32, 100.0)
+    _fake_run(tmp_path, "f", "sac", "Hopper-v5", 32, 200.0)
+    cost = sweep.estimate(hopper, tmp_path)
+    assert cost.cpu_hours == pytest.approx(1e6 * 7.5e-3 / 3600)
+    assert "e, f" in cost.basis and "evaluations included" in cost.basis
+    assert cost.memory_gb == bench.memory_gb
+    # the batch-256 Ant entry is not estimated from batch-32 runs
+    ant = specs["sac-ant-auto-b256-s0"]
+    _fake_run(tmp_path, "g", "sac", "Ant-v5", 256, 40.0)
+    assert sweep.estimate(ant, tmp_path).cpu_hours == pytest.approx(
+        1e6 * 25e-3 / 3600
+    )
 
 
 # -- runs on Ray ---------------------------------------------------------
