@@ -671,8 +671,8 @@ def pending_table(root: Path | None = None) -> str:
             lines.append(
                 f"| `{entry}` | {specs[0].budget:,} | {seeds} | "
                 f"{cost.cpu_hours:,.1f} | {cost.memory_gb:,.1f} | "
-                f"{cost.basis} | `rlteach sweep experiments/{path.name} --only "
-                f"entry={entry}` |"
+                f"{cost.basis} | `rlteach sweep experiments/{path.name} "
+                f"--only entry={entry}` |"
             )
     if len(lines) == 2:
         return "Every run of the sweep files is in `results/`."
