@@ -688,12 +688,14 @@ def publish(
     root: Path | None = None,
     video_seconds: float = 15.0,
     progress: bool = False,
+    note: str | None = None,
 ) -> Path:
     """Copy a finished run's small artifacts into ``results/<name>/``.
 
     Writes config.json (``run_dir`` set to the new folder), log.csv,
     checkpoints/final.pt (no replay), curve.png, video.mp4 (at most
-    ``video_seconds`` of the final policy) and run.json. Refuses a run
+    ``video_seconds`` of the final policy) and run.json (with ``note``,
+    e.g. what else shared the machine, when given). Refuses a run
     without ``final.pt`` (unfinished) or a file over 20 MB.
     """
     src = Path(run_dir)
@@ -768,6 +770,8 @@ def publish(
         "best_return": max(means) if means else None,
         "date": datetime.date.today().isoformat(),
     }
+    if note:
+        info["note"] = note
     (dest / "run.json").write_text(json.dumps(info, indent=2) + "\n")
     for path in dest.rglob("*"):
         require(
@@ -799,6 +803,11 @@ def _parser() -> argparse.ArgumentParser:
         "--commit", default=None, help="commit the run was made at"
     )
     pub.add_argument("--video-seconds", type=float, default=15.0)
+    pub.add_argument(
+        "--note",
+        default=None,
+        help="a line for run.json, e.g. what else shared the machine",
+    )
     sub.add_parser("list", help="print the table of results/")
     return p
 
@@ -813,6 +822,7 @@ def main(argv: list[str] | None = None) -> int:
             args.command,
             commit=args.commit,
             video_seconds=args.video_seconds,
+            note=args.note,
         )
         print(f"wrote {dest}")
         return 0

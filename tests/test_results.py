@@ -30,6 +30,7 @@ def test_publish_writes_every_artifact(finished_run):
         commit="abc123",
         root=tmp / "results",
         video_seconds=1.0,
+        note="shared with a second run",
     )
     names = {p.relative_to(dest).as_posix() for p in dest.rglob("*")}
     assert {
@@ -43,6 +44,7 @@ def test_publish_writes_every_artifact(finished_run):
     info = json.loads((dest / "run.json").read_text())
     assert info["algo"] == "sac"
     assert info["commit"] == "abc123"
+    assert info["note"] == "shared with a second run"
     assert info["steps"] == 400
     assert info["wall_seconds"] > 0
     assert info["steps_per_second"] == pytest.approx(
@@ -355,3 +357,18 @@ def test_the_pending_table_says_what_each_estimate_is_from(tmp_path):
     row = next(r for r in table.splitlines() if "`sac-hopper-auto`" in r)
     assert "measured: sac-hopper-auto-s0 (125 steps/s" in row
     assert "| 2.2 |" in row  # 1M steps at 8 ms
+
+
+def test_the_publish_command_writes_the_note(
+    finished_run, tmp_path, monkeypatch
+):
+    run_dir, _ = finished_run
+    monkeypatch.setattr(results, "results_root", lambda: tmp_path)
+    code = results.main(
+        ["publish", str(run_dir), "--name", "cli-s0", "--command", "cmd",
+         "--commit", "def456", "--video-seconds", "0.5",
+         "--note", "one torch thread, a second run beside it"]
+    )
+    info = json.loads((tmp_path / "cli-s0" / "run.json").read_text())
+    assert code == 0 and info["command"] == "cmd"
+    assert info["note"] == "one torch thread, a second run beside it"
