@@ -412,15 +412,34 @@ class Cost:
     basis: str
 
 
+#: The settings that change what one step costs: a run measured with the
+#: same values (those its algorithm has) prices another run's steps.
+COST_KEYS = (
+    "env_id",
+    "batch_size",
+    "hidden",
+    "train_freq",
+    "gradient_steps",
+    "noisy",
+    "dueling",
+    "prioritized",
+    "distributional",
+)
+
+
 def measured_rate(spec: RunSpec, results: Path) -> tuple[float, str] | None:
     """Wall milliseconds per step of the complete runs in ``results/``
-    that trained like ``spec`` would: same algorithm, env and batch size,
-    one seed per process (a ``--seeds`` run shares its process among K
-    learners). Their time includes the evaluations and the env's own
-    cost, which the benchmarks leave out. None when no such run exists.
-    The runs' mean cost per step, and a line naming them.
+    that trained like ``spec`` would: the same algorithm, the same
+    :data:`COST_KEYS` settings, one seed per process (a ``--seeds`` run
+    shares its process among K learners). Their time includes the
+    evaluations and the env's own cost, which the benchmarks leave out.
+    None when no such run exists; else the runs' mean cost per step and
+    a line naming them.
     """
-    cfg = spec.config()
+    from rlteach.training.run import config_to_dict
+
+    want = json.loads(json.dumps(config_to_dict(spec.config())))
+    keys = [k for k in COST_KEYS if k in want]
     costs, names = [], []
     for run_json in sorted(Path(results).glob("*/run.json")):
         try:
@@ -433,8 +452,7 @@ def measured_rate(spec: RunSpec, results: Path) -> tuple[float, str] | None:
             continue
         if (
             run.get("algo") == spec.algo
-            and config.get("env_id") == cfg.env_id
-            and config.get("batch_size") == cfg.batch_size
+            and all(config.get(k) == want[k] for k in keys)
             and "--seeds" not in str(run.get("command", ""))
             and sps > 0
         ):
@@ -452,8 +470,8 @@ def measured_rate(spec: RunSpec, results: Path) -> tuple[float, str] | None:
 def estimate(spec: RunSpec, results: Path) -> Cost:
     """CPU-hours and memory of one run from the measured costs.
 
-    Per step, where ``results/`` holds complete runs that trained the
-    same way (:func:`measured_rate`): their wall time per step,
+    Per step, where ``results/`` holds complete runs that trained at
+    the same cost (:func:`measured_rate`): their wall time per step,
     evaluations included. Otherwise the measured loop cost of
     ``results/bench/{sac,dqn}.json`` (SAC's on Hopper at batch 32 for
     DDPG and TD3 and every task and batch; DQN nature's, or rainbow's
@@ -485,9 +503,19 @@ def estimate(spec: RunSpec, results: Path) -> Cost:
             for k in ("env_step_ms", "act_ms", "add_ms")
         )
         ms = acting + (loop_ms - acting) / cfg.train_freq
+        extra = [
+            name
+            for name in ("dueling", "noisy", "prioritized")
+            if getattr(cfg, name) and kind == "nature"
+        ]
         basis = (
             f"benchmark: DQN {kind}, Pong, train_freq {cfg.train_freq}, "
             "evaluations not counted"
+            + (
+                f"; {', '.join(extra)} not priced (a low estimate)"
+                if extra
+                else ""
+            )
         )
         if is_atari(cfg.env_id):
             rows = replay.get("rows") or [{}]

@@ -339,20 +339,23 @@ def test_a_pending_entry_states_its_seeds(monkeypatch, tmp_path):
 
 
 def test_the_pending_table_says_what_each_estimate_is_from(tmp_path):
+    from rlteach import sweep
+    from rlteach.training.run import config_to_dict
+
     # nothing run: every entry is listed, estimated from the benchmarks
     table = results.pending_table(tmp_path)
     row = next(r for r in table.splitlines() if "`sac-hopper-auto`" in r)
     assert "benchmark: rlteach SAC" in row
     assert "--only entry=sac-hopper-auto`" in row
     # a complete like run: its wall time per step is the estimate
-    for name, content in (
-        ("run.json", dict(algo="sac", steps_per_second=125.0,
-                          command="rlteach train sac --seed 0")),
-        ("config.json", dict(env_id="Hopper-v5", batch_size=32)),
-    ):
-        folder = tmp_path / "sac-hopper-auto-s0"
-        folder.mkdir(exist_ok=True)
-        (folder / name).write_text(json.dumps(content))
+    _, specs = results.sweep_entry("sac-hopper-auto")
+    folder = tmp_path / "sac-hopper-auto-s0"
+    folder.mkdir()
+    config = config_to_dict(specs[0].config())
+    (folder / "config.json").write_text(json.dumps(config))
+    run = dict(algo="sac", steps_per_second=125.0, command="rlteach train")
+    (folder / "run.json").write_text(json.dumps(run))
+    assert sweep.measured_rate(specs[1], tmp_path) is not None
     table = results.pending_table(tmp_path)
     row = next(r for r in table.splitlines() if "`sac-hopper-auto`" in r)
     assert "measured: sac-hopper-auto-s0 (125 steps/s" in row

@@ -318,45 +318,59 @@ def test_estimates_use_the_measured_costs(tmp_path):
     assert boxing.cpu_hours / 5e6 < pong.cpu_hours / 5e5
 
 
-def _fake_run(root, name, algo, env_id, batch, sps, command="rlteach train"):
+def _fake_run(root, name, spec, sps, command="rlteach train", **changed):
+    """A published run of ``spec``'s config with ``changed`` settings."""
+    from rlteach.training.run import config_to_dict
+
     folder = root / name
     folder.mkdir()
-    (folder / "run.json").write_text(
-        json.dumps(
-            dict(algo=algo, steps_per_second=sps, command=command)
-        )
-    )
-    (folder / "config.json").write_text(
-        json.dumps(dict(env_id=env_id, batch_size=batch))
-    )
+    config = config_to_dict(spec.config())
+    algo = changed.pop("algo", spec.algo)
+    config.update(changed)
+    (folder / "config.json").write_text(json.dumps(config))
+    run = dict(algo=algo, steps_per_second=sps, command=command)
+    (folder / "run.json").write_text(json.dumps(run))
 
 
 def test_estimates_prefer_the_wall_time_of_like_runs(tmp_path):
     specs = {s.name: s for p in SWEEP_FILES for s in sweep.load_sweep(p)}
     hopper = specs["sac-hopper-auto-s1"]  # 1M steps, batch 32
     bench = sweep.estimate(hopper, tmp_path)
-    # runs that trained otherwise do not count: another env, another
-    # batch, another algorithm, K seeds sharing one process
-    _fake_run(tmp_path, "a", "sac", "Ant-v5", 32, 50.0)
-    _fake_run(tmp_path, "b", "sac", "Hopper-v5", 256, 50.0)
-    _fake_run(tmp_path, "c", "ddpg", "Hopper-v5", 32, 50.0)
-    _fake_run(tmp_path, "d", "sac", "Hopper-v5", 32, 50.0,
+    # runs that trained at another cost do not count: another env,
+    # batch, algorithm or network, noisy layers, K seeds in one process
+    _fake_run(tmp_path, "a", hopper, 50.0, env_id="Ant-v5")
+    _fake_run(tmp_path, "b", hopper, 50.0, batch_size=256)
+    _fake_run(tmp_path, "c", hopper, 50.0, algo="ddpg")
+    _fake_run(tmp_path, "d", hopper, 50.0, noisy=True)
+    _fake_run(tmp_path, "e", hopper, 50.0, hidden=[64, 64])
+    _fake_run(tmp_path, "f", hopper, 50.0,
               command="rlteach train sac --seeds 0,1,2")
     assert sweep.measured_rate(hopper, tmp_path) is None
     assert sweep.estimate(hopper, tmp_path).cpu_hours == bench.cpu_hours
-    # two like runs at 100 and 200 steps/s: their mean cost, 7.5 ms/step
-    _fake_run(tmp_path, "e", "sac", "Hopper-v5", 32, 100.0)
-    _fake_run(tmp_path, "f", "sac", "Hopper-v5", 32, 200.0)
+    # settings that leave the cost alone do not matter (alpha, seed)
+    _fake_run(tmp_path, "g", hopper, 100.0, alpha=0.2, seed=7)
+    _fake_run(tmp_path, "h", hopper, 200.0)
     cost = sweep.estimate(hopper, tmp_path)
+    # two like runs at 100 and 200 steps/s: their mean cost, 7.5 ms/step
     assert cost.cpu_hours == pytest.approx(1e6 * 7.5e-3 / 3600)
-    assert "e, f" in cost.basis and "evaluations included" in cost.basis
+    assert "g, h" in cost.basis and "evaluations included" in cost.basis
     assert cost.memory_gb == bench.memory_gb
-    # the batch-256 Ant entry is not estimated from batch-32 runs
+    # the batch-256 Ant entry is priced by batch-256 Ant runs only
     ant = specs["sac-ant-auto-b256-s0"]
-    _fake_run(tmp_path, "g", "sac", "Ant-v5", 256, 40.0)
+    _fake_run(tmp_path, "i", ant, 40.0)
     assert sweep.estimate(ant, tmp_path).cpu_hours == pytest.approx(
         1e6 * 25e-3 / 3600
     )
+    # a DQN variant is priced by runs of the same extensions only
+    nature = specs["dqn-pong-nature-s0"]
+    per = specs["dqn-pong-per-s0"]
+    _fake_run(tmp_path, "j", nature, 20.0)
+    assert sweep.estimate(nature, tmp_path).cpu_hours == pytest.approx(
+        5e5 * 50e-3 / 3600
+    )
+    assert sweep.measured_rate(per, tmp_path) is None
+    assert "prioritized not priced" in sweep.estimate(per, tmp_path).basis
+    assert "not priced" not in sweep.estimate(nature, tmp_path / "no").basis
 
 
 # -- runs on Ray ---------------------------------------------------------
