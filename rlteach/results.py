@@ -529,6 +529,17 @@ def _claims() -> list[tuple[str, str, str, str, str, int | None]]:
             ("nstep-2", "2-step DQN"),
         )
     ]
+    out.append(
+        (
+            "09",
+            "all5 with 2-step returns beats Nature DQN on Pong at 100k "
+            "steps",
+            "dqn-pong-all5-2step-100k",
+            "dqn-pong-nature-100k",
+            "greater",
+            None,
+        )
+    )
     for task in ("Hopper", "Ant", "HalfCheetah"):
         for tag, alpha in (
             ("auto", "learned alpha"),
