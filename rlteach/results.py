@@ -130,16 +130,23 @@ def interquartile_mean(values: Sequence[float]) -> float:
     return float((w * x).sum() / w.sum())
 
 
-def bootstrap_ci(values: Sequence[float], ci=0.95, n_boot=10_000, seed=0):
-    """Percentile bootstrap interval of the mean; ``(m, m)`` for one value."""
+def t_interval(
+    values: Sequence[float], ci: float = 0.95
+) -> tuple[float, float] | None:
+    r"""Student's ``ci`` interval of the mean,
+    :math:`\bar x \pm t_{n-1} s / \sqrt n`; None for fewer than two
+    values. With three seeds it is wide, as it should be: a percentile
+    bootstrap of three values is little more than their range, since
+    1/27 of its resamples repeat the smallest value."""
+    from scipy import stats
+
     x = np.asarray(values, dtype=float)
-    require(len(x) > 0, "bootstrap_ci of no values")
-    if len(x) == 1:
-        return float(x[0]), float(x[0])
-    rng = np.random.default_rng(seed)
-    means = rng.choice(x, size=(n_boot, len(x))).mean(axis=1)
-    a = (1 - ci) / 2
-    return float(np.quantile(means, a)), float(np.quantile(means, 1 - a))
+    if len(x) < 2:
+        return None
+    half = float(stats.t.ppf(0.5 + ci / 2, len(x) - 1)) * float(
+        x.std(ddof=1) / math.sqrt(len(x))
+    )
+    return float(x.mean()) - half, float(x.mean()) + half
 
 
 def summary(folder: Path) -> dict[str, Any]:
@@ -266,7 +273,8 @@ def configuration(name: str) -> str:
 
 def aggregate(rows: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
     """Final returns of the complete runs, grouped by configuration:
-    seeds, mean, 95% bootstrap interval, IQM."""
+    seeds, mean, Student's 95% interval of the mean (None for one seed),
+    IQM."""
     groups: dict[str, list[dict[str, Any]]] = {}
     for r in rows:
         if r["state"] == "complete" and r["final_return"] is not None:
@@ -280,7 +288,7 @@ def aggregate(rows: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
             "budget": runs[0]["budget"],
             "seeds": sorted(r["seed"] for r in runs),
             "mean": float(np.mean(finals)),
-            "ci": bootstrap_ci(finals),
+            "ci": t_interval(finals),
             "iqm": interquartile_mean(finals),
         }
     return out
@@ -299,17 +307,21 @@ def configuration_table(
         return "No configuration has a complete run yet."
     lines = [
         "| configuration | env | budget | seeds | final return: mean "
-        "[95% CI] | IQM | published |",
+        "[95% t interval] | IQM | published |",
         "| --- | --- | ---: | ---: | --- | ---: | --- |",
     ]
     for key, g in groups.items():
         family = "sac" if g["algo"] == "sac" else g["algo"]
         refs = REFERENCES.get((family, g["env_id"]), [])
         published = "; ".join(f"{src}: {v:,.0f}" for src, v in refs) or "-"
-        lo, hi = g["ci"]
+        spread = (
+            "(one seed: no interval)"
+            if g["ci"] is None
+            else f"[{g['ci'][0]:,.1f}, {g['ci'][1]:,.1f}]"
+        )
         lines.append(
             f"| `{key}` | {g['env_id']} | {g['budget']:,} | "
-            f"{len(g['seeds'])} | {g['mean']:,.1f} [{lo:,.1f}, {hi:,.1f}] | "
+            f"{len(g['seeds'])} | {g['mean']:,.1f} {spread} | "
             f"{g['iqm']:,.1f} | {published} |"
         )
     return "\n".join(lines)

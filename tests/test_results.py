@@ -105,14 +105,16 @@ def test_interquartile_mean_by_hand(values, expected):
     assert results.interquartile_mean(values) == pytest.approx(expected)
 
 
-def test_bootstrap_ci_covers_the_mean_and_shrinks_with_n():
-    rng = np.random.default_rng(0)
-    small, large = rng.normal(size=5), rng.normal(size=500)
-    lo, hi = results.bootstrap_ci(small)
-    assert lo < small.mean() < hi
-    lo2, hi2 = results.bootstrap_ci(large)
-    assert hi2 - lo2 < hi - lo
-    assert results.bootstrap_ci([3.0]) == (3.0, 3.0)
+def test_t_interval_by_hand_and_against_scipy():
+    from scipy import stats
+
+    # mean 200, s = 100, t(0.975, 2) = 4.303: 200 +- 4.303 * 100 / sqrt 3
+    lo, hi = results.t_interval([100.0, 300.0, 200.0])
+    assert (lo, hi) == pytest.approx((200 - 248.4, 200 + 248.4), abs=0.1)
+    x = np.random.default_rng(0).normal(5.0, 2.0, size=7)
+    want = stats.t.interval(0.95, 6, loc=x.mean(), scale=stats.sem(x))
+    assert results.t_interval(x) == pytest.approx(want)
+    assert results.t_interval([3.0]) is None
 
 
 def test_no_results_is_said_plainly():
@@ -138,9 +140,11 @@ def test_configuration_table_groups_seeds_and_cites_references():
     group = groups["sac-hopper-auto"]
     assert group["seeds"] == [0, 1, 2]  # the partial run is left out
     assert group["mean"] == pytest.approx(200.0)
-    assert group["ci"][0] <= 200.0 <= group["ci"][1]
+    assert group["ci"] == pytest.approx(results.t_interval([100, 300, 200]))
     table = results.configuration_table(rows)
-    assert "| 3 | 200.0 [" in table and "3,620" in table
+    assert "| 3 | 200.0 [-48.4, 448.4] |" in table and "3,620" in table
+    one = results.configuration_table(rows[:1])
+    assert "| 1 | 100.0 (one seed: no interval) |" in one
     assert "No configuration" in results.configuration_table(rows[3:])
 
 
