@@ -430,8 +430,9 @@ COST_KEYS = (
 def measured_rate(spec: RunSpec, results: Path) -> tuple[float, str] | None:
     """Wall milliseconds per step of the complete runs in ``results/``
     that trained like ``spec`` would: the same algorithm, the same
-    :data:`COST_KEYS` settings, one seed per process (a ``--seeds`` run
-    shares its process among K learners). Their time includes the
+    :data:`COST_KEYS` settings, one seed per process (a ``--seeds`` run,
+    or a sweep's ``--seeds-per-process``, shares its process among K
+    learners). Their time includes the
     evaluations and the env's own cost, which the benchmarks leave out.
     None when no such run exists; else the runs' mean cost per step and
     a line naming them.
@@ -454,6 +455,7 @@ def measured_rate(spec: RunSpec, results: Path) -> tuple[float, str] | None:
             run.get("algo") == spec.algo
             and all(config.get(k) == want[k] for k in keys)
             and "--seeds" not in str(run.get("command", ""))
+            and run.get("seeds_in_process", 1) == 1
             and sps > 0
         ):
             costs.append(1000.0 / sps)
@@ -601,9 +603,17 @@ def _begin(spec: RunSpec, folder: Path) -> tuple[dict, bool]:
     return info, resume
 
 
-def _finish(spec: RunSpec, folder: Path, info: dict, record, wall: float):
-    """Write ``run.json``'s final fields; drop ``last.pt`` (``final.pt``
-    holds the same, without any replay)."""
+def _finish(
+    spec: RunSpec,
+    folder: Path,
+    info: dict,
+    record,
+    wall: float,
+    seeds_in_process: int = 1,
+):
+    """Write ``run.json``'s final fields (``seeds_in_process``: how many
+    learners shared the process and its wall time); drop ``last.pt``
+    (``final.pt`` holds the same, without any replay)."""
     from rlteach import results
     from rlteach.training.run import write_atomic
 
@@ -619,6 +629,7 @@ def _finish(spec: RunSpec, folder: Path, info: dict, record, wall: float):
         eval_means=record.eval_means,
         wall_seconds=round(info.get("wall_seconds", 0.0) + wall, 1),
         steps_per_second=round(record.steps_per_second, 1),
+        seeds_in_process=seeds_in_process,
         algo=spec.algo,
         machine=results.machine(),
         device=str(getattr(cfg, "device", "cpu")),
@@ -704,7 +715,9 @@ def train_group(
             stop.set()
         wall = time.perf_counter() - t0
         for spec, (info, _), record in zip(group, begun, records, strict=True):
-            _finish(spec, folders[spec.name], info, record, wall)
+            _finish(
+                spec, folders[spec.name], info, record, wall, len(group)
+            )
     results = []
     for spec in specs:
         folder = folders[spec.name]

@@ -345,6 +345,10 @@ def test_estimates_prefer_the_wall_time_of_like_runs(tmp_path):
     _fake_run(tmp_path, "e", hopper, 50.0, hidden=[64, 64])
     _fake_run(tmp_path, "f", hopper, 50.0,
               command="rlteach train sac --seeds 0,1,2")
+    _fake_run(tmp_path, "f2", hopper, 50.0)
+    run = json.loads((tmp_path / "f2" / "run.json").read_text())
+    run["seeds_in_process"] = 3
+    (tmp_path / "f2" / "run.json").write_text(json.dumps(run))
     assert sweep.measured_rate(hopper, tmp_path) is None
     assert sweep.estimate(hopper, tmp_path).cpu_hours == bench.cpu_hours
     # settings that leave the cost alone do not matter (alpha, seed)
@@ -427,6 +431,11 @@ def test_tiny_sweep_end_to_end_then_idempotent(ray_address, tmp_path, capsys):
         assert _training_steps(folder / "log.csv")[-1] <= budget
         assert _eval_steps(folder / "log.csv") == info["eval_steps"]
         assert info["final_eval"] == info["eval_means"][-1]
+        assert info["seeds_in_process"] == 1
+    # one seed per process: the finished runs price their like runs
+    specs = sweep.load_sweep(path)
+    rate = sweep.measured_rate(specs[0], results)
+    assert rate is not None and specs[0].name in rate[1]
     out = subprocess.run(
         [
             sys.executable,
@@ -657,6 +666,10 @@ def test_seeds_per_process_passes_seeds_to_a_batched_train(
         assert not (folder / "checkpoints" / "last.pt").exists()
         saved = json.loads((folder / "config.json").read_text())
         assert saved["seed"] == spec.seed
+        info = json.loads((folder / "run.json").read_text())
+        assert info["seeds_in_process"] == 2
+    # two learners shared the process: its time prices no other run
+    assert sweep.measured_rate(specs[0], tmp_path / "results") is None
     # done runs are skipped: a second call trains nothing
     assert sweep.train_group(specs, tmp_path) == out and len(calls) == 1
 
