@@ -432,10 +432,9 @@ def measured_rate(spec: RunSpec, results: Path) -> tuple[float, str] | None:
     that trained like ``spec`` would: the same algorithm, the same
     :data:`COST_KEYS` settings, one seed per process (a ``--seeds`` run,
     or a sweep's ``--seeds-per-process``, shares its process among K
-    learners). Their time includes the
-    evaluations and the env's own cost, which the benchmarks leave out.
-    None when no such run exists; else the runs' mean cost per step and
-    a line naming them.
+    learners). Their time includes the evaluations and the env's own
+    cost, which the benchmarks leave out. None when no such run exists;
+    else the runs' mean cost per step and a line naming them.
     """
     from rlteach.training.run import config_to_dict
 
