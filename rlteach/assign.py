@@ -90,6 +90,11 @@ DEFAULT_DIST = Path("dist") / "assignments"
 DEFAULT_TIMEOUT = 10.0
 #: seconds one code cell of the submission may take
 DEFAULT_CELL_TIMEOUT = 60.0
+#: seconds a fresh grading kernel may take to answer its first message. A
+#: kernel that starts at all answers within seconds on an idle machine, but
+#: several graders on a loaded 2-core machine have taken over 180 s (the
+#: limit once used); this bounds only a kernel that never starts.
+KERNEL_START_TIMEOUT = 600
 #: the variable through which the grader tells the kernel the test limit
 TIMEOUT_ENV = "RLTEACH_ASSIGN_TIMEOUT"
 
@@ -1203,7 +1208,7 @@ def _worker(
             super().__init__(**kw)
             self.timeout_func = cell_limit
             self.interrupt_on_timeout = True
-            self.startup_timeout = 180
+            self.startup_timeout = KERNEL_START_TIMEOUT
 
     preprocessors.ExecutePreprocessor = TimedExecutePreprocessor
     original = nbformat.read(submission, as_version=4)
@@ -1310,7 +1315,11 @@ def _hard_limit(
     timeout: float, cell_timeout: float, n_cells: int, n_tests: int
 ) -> float:
     """Seconds after which a grading is stopped whatever it is doing."""
-    return cell_timeout * (n_cells + 2) + timeout * (2 * n_tests + 4) + 180
+    return (
+        cell_timeout * (n_cells + 2)
+        + timeout * (2 * n_tests + 4)
+        + KERNEL_START_TIMEOUT
+    )
 
 
 def _grade_kernel(

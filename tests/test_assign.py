@@ -1019,3 +1019,12 @@ def test_capstone_commands_are_valid(monkeypatch):
     assert len({c.run_dir for c in seen}) == len(commands)
     # one command trains five seeds in one process
     assert [s for s in seed_lists if s] == [[0, 1, 2, 3, 4]]
+
+
+def test_a_slow_kernel_start_is_waited_for_not_stopped():
+    # a grading kernel that is slow to start on a loaded machine gets the
+    # start limit, and the whole grading's hard limit leaves it that time
+    assert assign.KERNEL_START_TIMEOUT >= 300
+    for n_cells, n_tests in [(0, 0), (5, 3)]:
+        limit = assign._hard_limit(1.0, 1.0, n_cells, n_tests)
+        assert limit > assign.KERNEL_START_TIMEOUT
