@@ -327,6 +327,19 @@ def configuration_table(
     return "\n".join(lines)
 
 
+def budget_schedule(config: dict) -> str:
+    """What in a run's training depends on its budget (``""`` if
+    nothing): such a run's first N steps differ from a run of N steps,
+    so :func:`run_finals` may not read them as one. Of the library's
+    agents only prioritized replay does: its importance-sampling
+    exponent reaches ``per_beta_end`` at ``total_steps``. Epsilon, the
+    learning rates and the temperature follow fixed step counts."""
+    if config.get("prioritized"):
+        end = config.get("per_beta_end", 1.0)
+        return f"prioritized replay's beta reaches {end:g} at its budget"
+    return ""
+
+
 def run_finals(runs: Sequence[Path], at: int | None = None) -> list[float]:
     """Each run's final return (:func:`final_return`): the mean evaluation
     over the last 10% of its budget or, with ``at``, of its first ``at``
@@ -340,6 +353,13 @@ def run_finals(runs: Sequence[Path], at: int | None = None) -> list[float]:
             raise RLTeachError(
                 f"{run}: its evaluations end before step {at:,}"
             )
+        if at is not None and at < int(config["total_steps"]):
+            schedule = budget_schedule(config)
+            if schedule:
+                raise RLTeachError(
+                    f"{run}: its first {at:,} steps are not a run of "
+                    f"{at:,} steps ({schedule})"
+                )
         kept = [
             (s, m) for s, m in zip(steps, means, strict=True) if s <= budget
         ]
@@ -550,6 +570,16 @@ def _claims() -> list[tuple[str, str, str, str, str, int | None]]:
             "dqn-pong-nature-100k",
             "greater",
             None,
+        )
+    )
+    out.append(
+        (
+            "09",
+            "all5 with 2-step returns beats Nature DQN on Pong at 60k steps",
+            "dqn-pong-all5-2step-60k",
+            "dqn-pong-nature-100k",
+            "greater",
+            60_000,
         )
     )
     for task in ("Hopper", "Ant", "HalfCheetah"):

@@ -255,6 +255,14 @@ def test_run_finals_reads_a_prefix_as_a_shorter_budget(tmp_path):
     assert results.run_finals([folder], at=500) == [pytest.approx(50.0)]
     with pytest.raises(RLTeachError, match="end before step 2,000"):
         results.run_finals([folder], at=2000)
+    # a schedule that follows the budget makes the prefix another run
+    config = {"total_steps": 1000, "prioritized": True, "per_beta_end": 1.0}
+    (folder / "config.json").write_text(json.dumps(config))
+    with pytest.raises(RLTeachError, match="beta reaches 1 at its budget"):
+        results.run_finals([folder], at=500)
+    # read at its own budget it is its own run
+    assert results.run_finals([folder], at=1000) == [pytest.approx(95.0)]
+    assert results.budget_schedule({"prioritized": False}) == ""
 
 
 def test_claims_table_reads_entries_at_a_step_and_says_pending(
@@ -319,7 +327,11 @@ def test_every_seed_claim_names_two_sweep_entries_and_its_chapter():
         assert kind in results.CLAIM_KINDS, claim
         for entry in (a, b):
             results.sweep_entry(entry)  # raises for a made-up entry
-        assert at in (None, 300_000)
+        # a claim read at a step count reads both entries' runs there, so
+        # each entry's budget reaches it
+        for entry in (a, b):
+            budgets = {spec.budget for spec in results.sweep_entry(entry)[1]}
+            assert at is None or min(budgets) >= at, (claim, entry)
     for chapter in chapters:
         (page,) = book.glob(f"{chapter}_*.md")
         assert f'results.seed_claims("{chapter}")' in page.read_text()
