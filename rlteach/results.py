@@ -746,10 +746,12 @@ def publish(
     """Copy a finished run's small artifacts into ``results/<name>/``.
 
     Writes config.json (``run_dir`` set to the new folder), log.csv,
-    checkpoints/final.pt (no replay), curve.png, video.mp4 (at most
-    ``video_seconds`` of the final policy) and run.json (with ``note``,
-    e.g. what else shared the machine, when given). Refuses a run
-    without ``final.pt`` (unfinished) or a file over 20 MB.
+    checkpoints/final.pt (weights only: no replay, optimizer state or
+    target network; :func:`~rlteach.training.checkpoint.weights_only`),
+    curve.png, video.mp4 (at most ``video_seconds`` of the final policy)
+    and run.json (with ``note``, e.g. what else shared the machine, when
+    given). Refuses a run without ``final.pt`` (unfinished) or a file
+    over 20 MB.
     """
     src = Path(run_dir)
     final = src / "checkpoints" / "final.pt"
@@ -758,22 +760,30 @@ def publish(
         f"{src} has no checkpoints/final.pt: the run has not finished "
         "(resume it with `rlteach train ... --resume`)",
     )
-    from rlteach.training.checkpoint import load_checkpoint
+    from rlteach.training.checkpoint import (
+        load_checkpoint,
+        save_checkpoint,
+        weights_only,
+    )
 
     ckpt = load_checkpoint(final)
     require("replay" not in ckpt, f"{final} holds a replay buffer")
-    require(
-        final.stat().st_size <= MAX_FILE_BYTES,
-        f"{final} is {final.stat().st_size / 2**20:.1f} MB, over the 20 MB "
-        "a results folder may hold",
-    )
     dest = Path(root or results_root()) / name
     (dest / "checkpoints").mkdir(parents=True, exist_ok=True)
     config = json.loads((src / "config.json").read_text())
     config["run_dir"] = f"results/{name}"
     (dest / "config.json").write_text(json.dumps(config, indent=2) + "\n")
     shutil.copyfile(src / "log.csv", dest / "log.csv")
-    shutil.copyfile(final, dest / "checkpoints" / "final.pt")
+    if "agent" in ckpt:  # the library's agents: weights only
+        save_checkpoint(dest / "checkpoints" / "final.pt", weights_only(ckpt))
+    else:  # the SB3 control keeps its own small format
+        shutil.copyfile(final, dest / "checkpoints" / "final.pt")
+    weights = dest / "checkpoints" / "final.pt"
+    require(
+        weights.stat().st_size <= MAX_FILE_BYTES,
+        f"{weights} is {weights.stat().st_size / 2**20:.1f} MB, over the "
+        "20 MB a results folder may hold",
+    )
 
     import matplotlib
 

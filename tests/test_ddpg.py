@@ -242,3 +242,23 @@ def test_cli_trains_td3(tmp_path, capsys):
     assert "run folder" in capsys.readouterr().out
     agent = load_agent(run_dir)
     assert agent.cfg.algo == "td3" and agent.cfg.hidden == (16, 16)
+
+
+def test_weights_only_checkpoint_keeps_actor_and_critic(tmp_path):
+    from rlteach.training.checkpoint import (
+        load_checkpoint,
+        save_checkpoint,
+        weights_only,
+    )
+
+    record = ddpg.train(tiny(tmp_path, algo="td3"))
+    ckpt = load_checkpoint(record.run_dir / "checkpoints" / "final.pt")
+    path = save_checkpoint(tmp_path / "weights.pt", weights_only(ckpt))
+    agent = ddpg.load(path)
+    obs = torch.randn(8, 3)  # Pendulum
+    with torch.no_grad():
+        np.testing.assert_array_equal(
+            agent.actor(obs).numpy(), record.agent.actor(obs).numpy()
+        )
+        target = agent.actor_target(obs)
+    assert torch.equal(target, agent.actor(obs).detach())

@@ -294,3 +294,31 @@ def test_clip_grad_norm_matches_torch_bit_for_bit(max_norm):
         [p.grad for p in nets[0].parameters()]
     )
     assert (float(after) < float(theirs)) == scaled
+
+
+def test_weights_only_checkpoint_loads_the_same_greedy_agent(tmp_path):
+    from rlteach.training.checkpoint import (
+        load_checkpoint,
+        save_checkpoint,
+        weights_only,
+    )
+
+    record = dqn.train(tiny(tmp_path, dueling=True))
+    final = record.run_dir / "checkpoints" / "final.pt"
+    ckpt = load_checkpoint(final)
+    small = save_checkpoint(tmp_path / "weights.pt", weights_only(ckpt))
+    assert set(load_checkpoint(small)["agent"]) == {
+        "q_net",
+        "agent_rng",
+        "gradient_steps",
+        "weights_only",
+    }
+    # online weights alone: about half the file (no target, no Adam state)
+    assert small.stat().st_size < 0.6 * final.stat().st_size
+    agent = load_agent(small)
+    obs = np.array([0.01, -0.02, 0.03, 0.0], dtype=np.float32)
+    np.testing.assert_array_equal(
+        agent.q_values(obs), record.agent.q_values(obs)
+    )
+    for key, value in agent.q_net.state_dict().items():
+        assert torch.equal(agent.target_net.state_dict()[key], value)

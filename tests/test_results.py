@@ -6,10 +6,12 @@ import json
 
 import numpy as np
 import pytest
+import torch
 
 from rlteach import results
 from rlteach.agents import load_agent, sac
 from rlteach.errors import RLTeachError
+from rlteach.training.checkpoint import load_checkpoint, require_trainable
 from tests.continuous import tiny
 
 
@@ -56,6 +58,27 @@ def test_publish_writes_every_artifact(finished_run):
     # (saved in the source's last.pt) did not come along
     assert load_agent(dest).cfg.env_id == "Pendulum-v1"
     assert not (dest / "checkpoints" / "last.pt").exists()
+    # its checkpoint holds weights only; loaded, the agent acts and values
+    # states as the trained one does, its targets equal to its critics
+    state = load_checkpoint(dest / "checkpoints" / "final.pt")["agent"]
+    assert state["weights_only"]
+    assert not [k for k in state if "optimizer" in k or "target" in k]
+    trained, published = load_agent(run_dir), load_agent(dest)
+    obs = torch.randn(16, 3, generator=torch.Generator().manual_seed(0))
+    act = torch.rand(16, 1, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        mean_a = trained.policy(obs, deterministic=True)[0]
+        mean_b = published.policy(obs, deterministic=True)[0]
+        q_a = trained.critic(obs, act)[0]
+        q_b = published.critic(obs, act)[0]
+        target = published.critic_target(obs, act)[0]
+    assert torch.equal(mean_a, mean_b) and torch.equal(q_a, q_b)
+    assert torch.equal(target, q_b)
+    alphas = published.log_alpha.detach(), trained.log_alpha.detach()
+    assert torch.equal(*alphas)
+    with pytest.raises(RLTeachError, match="holds weights only"):
+        require_trainable(load_checkpoint(dest / "checkpoints" / "final.pt"),
+                          dest)
 
     row = results.summary(dest)
     steps, means = results.read_evaluations(dest / "log.csv")

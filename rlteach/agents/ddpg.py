@@ -48,6 +48,7 @@ from rlteach.errors import RLTeachError, require
 from rlteach.nets.critics import DeterministicActor, QCritic, TwinQ
 from rlteach.nets.modes import frozen, training_mode
 from rlteach.training.checkpoint import (
+    complete_weights_only,
     generator_state,
     load_checkpoint,
     load_state_checked,
@@ -374,5 +375,6 @@ def load(path: str | Path, device: str = "cpu") -> DDPGAgent:
         ckpt["action_low"],
         ckpt["action_high"],
     )
-    agent.load_state_dict(ckpt["agent"], path)
+    state = complete_weights_only(ckpt["agent"], agent.state_dict())
+    agent.load_state_dict(state, path)
     return agent

@@ -36,6 +36,7 @@ from rlteach.replay.prioritized import PrioritizedReplay
 from rlteach.replay.uniform import UniformReplay
 from rlteach.training.checkpoint import (
     Resumed,
+    complete_weights_only,
     generator_state,
     load_checkpoint,
     load_state_checked,
@@ -900,5 +901,6 @@ def load(path: str | Path, device: str = "cpu") -> DQNAgent:
     saved["device"] = device
     cfg = DQNConfig(**saved)
     agent = DQNAgent(cfg, tuple(ckpt["obs_shape"]), int(ckpt["n_actions"]))
-    agent.load_state_dict(ckpt["agent"], path)
+    state = complete_weights_only(ckpt["agent"], agent.state_dict())
+    agent.load_state_dict(state, path)
     return agent

@@ -53,6 +53,7 @@ from rlteach.nets.modes import frozen, training_mode
 from rlteach.replay.uniform import UniformReplay
 from rlteach.training.checkpoint import (
     Resumed,
+    complete_weights_only,
     generator_state,
     load_checkpoint,
     load_state_checked,
@@ -889,7 +890,8 @@ def load(path: str | Path, device: str = "cpu") -> SACAgent:
     path = checkpoint_path(path)
     ckpt = load_checkpoint(path, expected_algo=ALGO)
     agent = agent_from_checkpoint(ckpt, device)
-    agent.load_state_dict(ckpt["agent"], path)
+    state = complete_weights_only(ckpt["agent"], agent.state_dict())
+    agent.load_state_dict(state, path)
     return agent
 
 

@@ -86,6 +86,52 @@ def load_checkpoint(
     return payload
 
 
+#: each target network's online network, by their keys in an agent's
+#: ``state_dict()`` (DQN, SAC, DDPG and TD3)
+TARGET_OF = {
+    "target_net": "q_net",
+    "critic_target": "critic",
+    "actor_target": "actor",
+}
+
+
+def weights_only(ckpt: dict[str, Any]) -> dict[str, Any]:
+    """A final checkpoint with what acting and inspecting an agent need.
+
+    Keeps the networks the agent acts and values with (and SAC's
+    temperature), drops the optimizer states and the target networks: a
+    target is a copy or an average of its online network that only
+    training reads. An Atari agent's full checkpoint is 26 MB (Nature
+    DQN) or more, its weights 7-13 MB. The published runs in
+    ``results/`` hold these (:func:`rlteach.results.publish`); the
+    agents' ``load`` reads them through :func:`complete_weights_only`,
+    and a run cannot resume from one.
+    """
+    agent = {
+        key: value
+        for key, value in ckpt["agent"].items()
+        if key not in TARGET_OF and not key.endswith("optimizer")
+    }
+    agent["weights_only"] = True
+    return {**ckpt, "agent": agent}
+
+
+def complete_weights_only(
+    state: dict[str, Any], fresh: dict[str, Any]
+) -> dict[str, Any]:
+    """The agent state a ``load_state_dict`` expects, from the state of a
+    :func:`weights_only` checkpoint: each target network equal to its
+    online network, each optimizer as in ``fresh`` (a new agent's own
+    ``state_dict()``). A full state is returned unchanged."""
+    if not state.get("weights_only"):
+        return state
+    out = {k: v for k, v in state.items() if k != "weights_only"}
+    for key, value in fresh.items():
+        if key not in out:
+            out[key] = out[TARGET_OF[key]] if key in TARGET_OF else value
+    return out
+
+
 def load_state_checked(
     module: torch.nn.Module, state: dict, what: str, path: Path | str
 ) -> None:
@@ -147,6 +193,16 @@ def set_generator_state(rng: np.random.Generator, saved: dict) -> None:
     }
 
 
+def require_trainable(ckpt: dict[str, Any], path: Path | str) -> None:
+    """RLTeachError for a :func:`weights_only` checkpoint: it has no
+    optimizer state and no target networks to train on from."""
+    if ckpt.get("agent", {}).get("weights_only"):
+        raise RLTeachError(
+            f"{path} holds weights only (a published run): it can be "
+            "evaluated and rendered, not resumed"
+        )
+
+
 @dataclass
 class Resumed:
     """Where a resumed single-seed run picks up (:func:`resume_run`)."""
@@ -172,6 +228,7 @@ def resume_run(
     """
     path = run.last_checkpoint
     ckpt = load_checkpoint(path, expected_algo=algo)
+    require_trainable(ckpt, path)
     step = int(ckpt["step"])
     check_resume_config(
         ckpt["config"], config_to_dict(cfg), path, step, config_defaults(cfg)
