@@ -420,6 +420,7 @@ COST_KEYS = (
     "hidden",
     "train_freq",
     "gradient_steps",
+    "double",  # one more forward pass of the online network per update
     "noisy",
     "dueling",
     "prioritized",
@@ -506,7 +507,7 @@ def estimate(spec: RunSpec, results: Path) -> Cost:
         ms = acting + (loop_ms - acting) / cfg.train_freq
         extra = [
             name
-            for name in ("dueling", "noisy", "prioritized")
+            for name in ("double", "dueling", "noisy", "prioritized")
             if getattr(cfg, name) and kind == "nature"
         ]
         basis = (

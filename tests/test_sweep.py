@@ -373,6 +373,9 @@ def test_estimates_prefer_the_wall_time_of_like_runs(tmp_path):
         5e5 * 50e-3 / 3600
     )
     assert sweep.measured_rate(per, tmp_path) is None
+    double = specs["dqn-pong-double-s0"]  # one more forward pass
+    assert sweep.measured_rate(double, tmp_path) is None
+    assert "double not priced" in sweep.estimate(double, tmp_path).basis
     assert "prioritized not priced" in sweep.estimate(per, tmp_path).basis
     assert "not priced" not in sweep.estimate(nature, tmp_path / "no").basis
 
