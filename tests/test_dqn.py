@@ -303,22 +303,32 @@ def test_weights_only_checkpoint_loads_the_same_greedy_agent(tmp_path):
         weights_only,
     )
 
-    record = dqn.train(tiny(tmp_path, dueling=True))
+    record = dqn.train(tiny(tmp_path, dueling=True, noisy=True))
     final = record.run_dir / "checkpoints" / "final.pt"
     ckpt = load_checkpoint(final)
     small = save_checkpoint(tmp_path / "weights.pt", weights_only(ckpt))
-    assert set(load_checkpoint(small)["agent"]) == {
+    state = load_checkpoint(small)["agent"]
+    assert set(state) == {
         "q_net",
         "agent_rng",
         "gradient_steps",
         "weights_only",
     }
-    # online weights alone: about half the file (no target, no Adam state)
-    assert small.stat().st_size < 0.6 * final.stat().st_size
+    # the noisy layers keep their means only
+    assert not [k for k in state["q_net"] if "sigma" in k or "epsilon" in k]
+    assert [k for k in state["q_net"] if k.endswith("weight_mu")]
+    # a quarter of the file or less: no target, no Adam state, no sigma
+    assert small.stat().st_size < 0.3 * final.stat().st_size
     agent = load_agent(small)
     obs = np.array([0.01, -0.02, 0.03, 0.0], dtype=np.float32)
+    # the greedy (mean) network is the trained one's, and with zero noise
+    # the network in training mode is that network too
     np.testing.assert_array_equal(
         agent.q_values(obs), record.agent.q_values(obs)
     )
+    agent.q_net.train()
+    with torch.no_grad():
+        noisy_mode = agent.q_net(torch.as_tensor(obs)[None])[0].numpy()
+    np.testing.assert_allclose(noisy_mode, agent.q_values(obs), rtol=1e-6)
     for key, value in agent.q_net.state_dict().items():
         assert torch.equal(agent.target_net.state_dict()[key], value)

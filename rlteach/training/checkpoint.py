@@ -99,21 +99,32 @@ def weights_only(ckpt: dict[str, Any]) -> dict[str, Any]:
     """A final checkpoint with what acting and inspecting an agent need.
 
     Keeps the networks the agent acts and values with (and SAC's
-    temperature), drops the optimizer states and the target networks: a
+    temperature), drops the optimizer states and the target networks (a
     target is a copy or an average of its online network that only
-    training reads. An Atari agent's full checkpoint is 26 MB (Nature
-    DQN) or more, its weights 7-13 MB. The published runs in
+    training reads) and the noise scales of noisy layers (acting
+    greedily, as evaluation does, uses their means only; loaded, their
+    noise is zero). An Atari agent's full checkpoint is 26 MB (Nature
+    DQN) to over 50 MB (all5's noisy dueling head), its weights 7-13 MB. The published runs in
     ``results/`` hold these (:func:`rlteach.results.publish`); the
     agents' ``load`` reads them through :func:`complete_weights_only`,
     and a run cannot resume from one.
     """
-    agent = {
-        key: value
-        for key, value in ckpt["agent"].items()
-        if key not in TARGET_OF and not key.endswith("optimizer")
-    }
+    agent = {}
+    for key, value in ckpt["agent"].items():
+        if key in TARGET_OF or key.endswith("optimizer"):
+            continue
+        if isinstance(value, dict):  # a network: noisy layers' means only
+            value = {k: v for k, v in value.items() if not _noise(k)}
+        agent[key] = value
     agent["weights_only"] = True
     return {**ckpt, "agent": agent}
+
+
+def _noise(key: str) -> bool:
+    """A NoisyLinear noise scale or noise draw (``weight_sigma``,
+    ``bias_sigma``, ``epsilon_in``, ``epsilon_out``)."""
+    name = key.rsplit(".", 1)[-1]
+    return name.endswith("_sigma") or name in ("epsilon_in", "epsilon_out")
 
 
 def complete_weights_only(
@@ -126,6 +137,15 @@ def complete_weights_only(
     if not state.get("weights_only"):
         return state
     out = {k: v for k, v in state.items() if k != "weights_only"}
+    for key, value in fresh.items():
+        if key in out and isinstance(value, dict):
+            # noisy layers get zero noise: the network is its mean
+            # network, the greedy policy that evaluation measures, in
+            # training mode too
+            out[key] = {
+                k: out[key][k] if k in out[key] else torch.zeros_like(v)
+                for k, v in value.items()
+            }
     for key, value in fresh.items():
         if key not in out:
             out[key] = out[TARGET_OF[key]] if key in TARGET_OF else value
