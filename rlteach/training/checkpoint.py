@@ -103,11 +103,12 @@ def weights_only(ckpt: dict[str, Any]) -> dict[str, Any]:
     target is a copy or an average of its online network that only
     training reads) and the noise scales of noisy layers (acting
     greedily, as evaluation does, uses their means only; loaded, their
-    noise is zero). An Atari agent's full checkpoint is 26 MB (Nature
-    DQN) to over 50 MB (all5's noisy dueling head), its weights 7-13 MB. The published runs in
-    ``results/`` hold these (:func:`rlteach.results.publish`); the
-    agents' ``load`` reads them through :func:`complete_weights_only`,
-    and a run cannot resume from one.
+    noise is zero). On Pong, Nature DQN's full final checkpoint is 25.8
+    MiB and its weights 6.5 MiB; all5's (a noisy dueling head) 99.4 and
+    12.6 MiB. The published runs in ``results/`` hold these
+    (:func:`rlteach.results.publish`); the agents' ``load`` reads them
+    through :func:`complete_weights_only`, and a run cannot resume from
+    one.
     """
     agent = {}
     for key, value in ckpt["agent"].items():
