@@ -746,8 +746,9 @@ def publish(
     """Copy a finished run's small artifacts into ``results/<name>/``.
 
     Writes config.json (``run_dir`` set to the new folder), log.csv,
-    checkpoints/final.pt (weights only: no replay, optimizer state or
-    target network; :func:`~rlteach.training.checkpoint.weights_only`),
+    checkpoints/final.pt (weights only: no replay, optimizer state,
+    target network or noise scales;
+    :func:`~rlteach.training.checkpoint.weights_only`),
     curve.png, video.mp4 (at most ``video_seconds`` of the final policy)
     and run.json (with ``note``, e.g. what else shared the machine, when
     given). Refuses a run without ``final.pt`` (unfinished) or a file

@@ -332,3 +332,20 @@ def test_weights_only_checkpoint_loads_the_same_greedy_agent(tmp_path):
     np.testing.assert_allclose(noisy_mode, agent.q_values(obs), rtol=1e-6)
     for key, value in agent.q_net.state_dict().items():
         assert torch.equal(agent.target_net.state_dict()[key], value)
+
+
+def test_a_weights_only_checkpoint_missing_a_weight_is_refused(tmp_path):
+    from rlteach.training.checkpoint import (
+        load_checkpoint,
+        save_checkpoint,
+        weights_only,
+    )
+
+    record = dqn.train(tiny(tmp_path, noisy=True))
+    final = record.run_dir / "checkpoints" / "final.pt"
+    small = weights_only(load_checkpoint(final))
+    mu = next(k for k in small["agent"]["q_net"] if k.endswith("weight_mu"))
+    del small["agent"]["q_net"][mu]
+    path = save_checkpoint(tmp_path / "broken.pt", small)
+    with pytest.raises(RLTeachError, match="does not match"):
+        load_agent(path)

@@ -143,9 +143,15 @@ def complete_weights_only(
             # noisy layers get zero noise: the network is its mean
             # network, the greedy policy that evaluation measures, in
             # training mode too
+            # (only noise is filled: a weight that is missing still
+            # fails load_state_checked)
             out[key] = {
-                k: out[key][k] if k in out[key] else torch.zeros_like(v)
-                for k, v in value.items()
+                **{
+                    k: torch.zeros_like(v)
+                    for k, v in value.items()
+                    if _noise(k) and k not in out[key]
+                },
+                **out[key],
             }
     for key, value in fresh.items():
         if key not in out:
