@@ -155,8 +155,10 @@ def cmd_train(argv: list[str]) -> int:
         f"run folder: {record.run_dir}\n"
         f"steps: {record.steps}  episodes: {record.episodes}  "
         f"steps/s: {record.steps_per_second:.0f}\n"
-        f"eval mean return: final {record.final_eval:.2f}  "
-        f"best {record.best_eval:.2f}"
+        f"evaluation mean return: last {record.last_eval:.2f}  best "
+        f"{record.best_eval:.2f}  final return {record.final_return:.2f} "
+        "(the mean of the evaluations in the last 10% of the steps, as "
+        "results/ and the book report it)"
     )
     return 0
 

@@ -1,10 +1,12 @@
 """The command line: user errors exit 2 with one line, no traceback."""
 
+import re
 import subprocess
 import sys
 
 import pytest
 
+from rlteach import results
 from rlteach.cli import main
 
 
@@ -72,11 +74,11 @@ def test_train_eval_plot_round_trip(tmp_path, capsys):
             "--variant",
             "double",
             "--total-steps",
-            "400",
+            "1000",
             "--learning-starts",
             "100",
             "--eval-every",
-            "200",
+            "50",
             "--eval-episodes",
             "1",
             "--run-dir",
@@ -85,7 +87,14 @@ def test_train_eval_plot_round_trip(tmp_path, capsys):
         ]
     )
     assert code == 0
-    assert "run folder" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "run folder" in out
+    # the final return printed is the one results/ reads from the log
+    printed = float(re.search(r"final return (-?[\d.]+)", out).group(1))
+    steps, means = results.read_evaluations(run / "log.csv")
+    late = [m for s, m in zip(steps, means, strict=True) if s >= 900]
+    assert len(late) == 3
+    assert printed == pytest.approx(sum(late) / 3, abs=0.005)
     assert main(["eval", str(run), "--episodes", "2"]) == 0
     assert "mean return" in capsys.readouterr().out
     assert main(["plot", str(run)]) == 0

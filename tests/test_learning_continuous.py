@@ -31,7 +31,7 @@ def _check(record, budget: int, started: float) -> None:
     print(f"{record.algo}: {minutes:.1f} min; eval curve {curve}")
     assert record.steps <= budget
     assert record.eval_steps[-1] == record.steps
-    assert record.final_eval >= THRESHOLD, curve
+    assert record.last_eval >= THRESHOLD, curve
     assert (record.run_dir / "checkpoints" / "final.pt").exists()
 
 

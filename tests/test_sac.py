@@ -379,6 +379,6 @@ def test_hopper_short_run_with_every_option(tmp_path, options):
     assert record.steps == 300
     assert record.agent.gradient_steps == 100
     assert record.agent.act_dim == 3 and record.agent.obs_dim == 11
-    assert np.isfinite(record.final_eval)
+    assert np.isfinite(record.last_eval)
     rows = [r for r in read_log(record.run_dir / "log.csv") if r["alpha"]]
     assert rows and all(np.isfinite(float(r["critic2_loss"])) for r in rows)

@@ -433,7 +433,14 @@ def test_tiny_sweep_end_to_end_then_idempotent(ray_address, tmp_path, capsys):
         assert info["steps"] == budget and len(info["attempts"]) == 1
         assert _training_steps(folder / "log.csv")[-1] <= budget
         assert _eval_steps(folder / "log.csv") == info["eval_steps"]
-        assert info["final_eval"] == info["eval_means"][-1]
+        assert info["last_eval"] == info["eval_means"][-1]
+        # the mean of the evaluations in the last 10% (else the last one)
+        pairs = zip(info["eval_steps"], info["eval_means"], strict=True)
+        late = [m for s, m in pairs if s >= 0.9 * budget]
+        late = late or info["eval_means"][-1:]
+        assert late and info["final_return"] == pytest.approx(
+            sum(late) / len(late)
+        )
         assert info["seeds_in_process"] == 1
     # one seed per process: the finished runs price their like runs
     specs = sweep.load_sweep(path)

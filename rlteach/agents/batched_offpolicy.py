@@ -431,7 +431,8 @@ class SeedRuns:
             status = (
                 f"STOPPED at step {self.diverged[seed]} (non-finite loss)"
                 if seed in self.diverged
-                else f"final eval {rec.final_eval:.2f}"
+                else f"last eval {rec.last_eval:.2f}, final return "
+                f"{rec.final_return:.2f}"
             )
             lines.append(
                 f"seed {seed}: {rec.run_dir}  steps {rec.steps}  {status}"

@@ -424,8 +424,20 @@ class RunRecord:
     agent: Any = dataclasses.field(default=None, repr=False)
 
     @property
-    def final_eval(self) -> float:
+    def last_eval(self) -> float:
+        """The mean return of the last evaluation."""
         return self.eval_means[-1] if self.eval_means else float("nan")
+
+    @property
+    def final_return(self) -> float:
+        """The mean of the evaluations in the last 10% of the steps run:
+        the final return that ``results/`` and the book report
+        (:func:`rlteach.results.final_return`); less noisy than
+        :attr:`last_eval`, a single evaluation."""
+        from rlteach.results import final_return
+
+        value = final_return(self.eval_steps, self.eval_means, self.steps)
+        return float("nan") if value is None else value
 
     @property
     def best_eval(self) -> float:
