@@ -229,9 +229,12 @@ def test_a_chapter_opens_runs_and_saves_unchanged_in_jupyterlab(lab_server):
                       try { await v.play(); }
                       catch (e) { return 'play: ' + e; }
                       const t0 = v.currentTime;
-                      await new Promise(r => setTimeout(r, 1500));
-                      return v.currentTime > t0 ? 'playing'
-                        : 'stuck at ' + v.currentTime;
+                      // up to 10 s: a loaded machine decodes slowly
+                      for (let i = 0; i < 40; i++) {
+                        await new Promise(r => setTimeout(r, 250));
+                        if (v.currentTime > t0) return 'playing';
+                      }
+                      return 'stuck at ' + v.currentTime;
                     }"""
                 )
                 assert played == "playing", played
