@@ -371,6 +371,49 @@ def run_finals(runs: Sequence[Path], at: int | None = None) -> list[float]:
     return out
 
 
+def evaluation_spread(run: Path, after: int) -> dict[str, float]:
+    """How one run's evaluations behave, for the book's "what the runs
+    show" cells: its final return (:func:`run_finals`), its best
+    evaluation and the step of it, and, over the evaluations at or after
+    step ``after``, their median, 10th and 90th percentiles and the median
+    standard deviation of the episodes within one evaluation (``within``:
+    small when the swings are between evaluations, not chance inside
+    one)."""
+    from rlteach.plots import curve, load_runs
+
+    log = load_runs(Path(run))[0]
+    steps, means = curve(log, "eval_mean")
+    _, stds = curve(log, "eval_std")
+    late = steps >= after
+    require(
+        late.any(),
+        f"{run}: no evaluation at or after step {after:,} "
+        f"(the last is at {steps[-1] if steps.size else 0:,.0f})",
+    )
+    p10, p90 = np.percentile(means[late], [10, 90])
+    return {
+        "final": run_finals([run])[0],
+        "best": float(means.max()),
+        "best_at": int(steps[means.argmax()]),
+        "median": float(np.median(means[late])),
+        "p10": float(p10),
+        "p90": float(p90),
+        "within": float(np.median(stds[late])),
+    }
+
+
+def spread_line(name: str, spread: dict[str, float], after: int) -> str:
+    """One printed line for :func:`evaluation_spread`'s numbers."""
+    s = spread
+    return (
+        f"{name}: final return {s['final']:.0f}, best {s['best']:.0f} "
+        f"(at {s['best_at']:,} steps); after {after // 1000}k steps median "
+        f"{s['median']:.0f}, 10th-90th percentile [{s['p10']:.0f}, "
+        f"{s['p90']:.0f}], median std within an evaluation "
+        f"{s['within']:.0f}"
+    )
+
+
 #: what a claim says about configuration A against B, and how the 95%
 #: interval of mean(A) - mean(B) decides it (``margin``: a fraction of
 #: |mean(B)|, the size of a difference that counts as "little")

@@ -288,6 +288,32 @@ def test_run_finals_reads_a_prefix_as_a_shorter_budget(tmp_path):
     assert results.budget_schedule({"prioritized": False}) == ""
 
 
+def test_evaluation_spread_by_hand(tmp_path):
+    folder = tmp_path / "run"
+    folder.mkdir()
+    (folder / "config.json").write_text(json.dumps({"total_steps": 1000}))
+    # evaluations at 100..1000: means 10, 20, ..., 60, then 5, 80, 70, 90
+    means = [10, 20, 30, 40, 50, 60, 5, 80, 70, 90]
+    stds = [1, 1, 1, 1, 1, 2, 3, 4, 5, 6]
+    rows = ["step,episode,episode_return,eval_mean,eval_std"]
+    rows += [f"{100 * (i + 1)},{i},,{m},{s}"
+             for i, (m, s) in enumerate(zip(means, stds, strict=True))]
+    rows.insert(3, "250,9,12.5,,")  # a training row: not an evaluation
+    (folder / "log.csv").write_text("\n".join(rows) + "\n")
+    spread = results.evaluation_spread(folder, after=600)
+    late = [60, 5, 80, 70, 90]  # steps 600..1000
+    assert spread["final"] == pytest.approx(80.0)  # steps 900 and 1000
+    assert spread["final"] == results.run_finals([folder])[0]
+    assert (spread["best"], spread["best_at"]) == (90.0, 1000)
+    assert spread["median"] == 70.0
+    assert spread["p10"] == pytest.approx(np.percentile(late, 10))
+    assert spread["p10"] == pytest.approx(5 + 0.4 * (60 - 5))
+    assert spread["p90"] == pytest.approx(80 + 0.6 * (90 - 80))
+    assert spread["within"] == 4.0  # median of 2, 3, 4, 5, 6
+    with pytest.raises(RLTeachError, match="no evaluation at or after"):
+        results.evaluation_spread(folder, after=2000)
+
+
 def test_claims_table_reads_entries_at_a_step_and_says_pending(
     monkeypatch, tmp_path
 ):
