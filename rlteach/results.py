@@ -383,7 +383,7 @@ def evaluation_spread(run: Path, after: int) -> dict[str, float]:
 
     log = load_runs(Path(run))[0]
     steps, means = curve(log, "eval_mean")
-    _, stds = curve(log, "eval_std")
+    std_steps, stds = curve(log, "eval_std")
     late = steps >= after
     require(
         late.any(),
@@ -398,7 +398,7 @@ def evaluation_spread(run: Path, after: int) -> dict[str, float]:
         "median": float(np.median(means[late])),
         "p10": float(p10),
         "p90": float(p90),
-        "within": float(np.median(stds[late])),
+        "within": float(np.median(stds[std_steps >= after])),
     }
 
 
