@@ -607,8 +607,7 @@ def _claims() -> list[tuple[str, str, str, str, str, int | None]]:
     out.append(
         (
             "09",
-            "all5 with 2-step returns beats Nature DQN on Pong at 100k "
-            "steps",
+            "all5 with 2-step returns beats Nature DQN on Pong at 100k steps",
             "dqn-pong-all5-2step-100k",
             "dqn-pong-nature-100k",
             "greater",

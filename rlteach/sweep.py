@@ -445,9 +445,7 @@ def measured_rate(spec: RunSpec, results: Path) -> tuple[float, str] | None:
     for run_json in sorted(Path(results).glob("*/run.json")):
         try:
             run = json.loads(run_json.read_text())
-            config = json.loads(
-                (run_json.parent / "config.json").read_text()
-            )
+            config = json.loads((run_json.parent / "config.json").read_text())
             sps = float(run["steps_per_second"])
         except (OSError, ValueError, KeyError, TypeError):
             continue
@@ -546,8 +544,7 @@ def estimate(spec: RunSpec, results: Path) -> Cost:
         )
         ms *= cfg.gradient_steps / cfg.train_freq
         basis = (
-            f"benchmark: {case}, Hopper-v5, batch 32, evaluations not "
-            "counted"
+            f"benchmark: {case}, Hopper-v5, batch 32, evaluations not counted"
         )
         obs, act = _dims(cfg.env_id)
         replay_gb = cfg.buffer_size * (8 * obs + 4 * act + 6) / GB
@@ -716,9 +713,7 @@ def train_group(
             stop.set()
         wall = time.perf_counter() - t0
         for spec, (info, _), record in zip(group, begun, records, strict=True):
-            _finish(
-                spec, folders[spec.name], info, record, wall, len(group)
-            )
+            _finish(spec, folders[spec.name], info, record, wall, len(group))
     results = []
     for spec in specs:
         folder = folders[spec.name]

@@ -77,8 +77,9 @@ def test_publish_writes_every_artifact(finished_run):
     alphas = published.log_alpha.detach(), trained.log_alpha.detach()
     assert torch.equal(*alphas)
     with pytest.raises(RLTeachError, match="holds weights only"):
-        require_trainable(load_checkpoint(dest / "checkpoints" / "final.pt"),
-                          dest)
+        require_trainable(
+            load_checkpoint(dest / "checkpoints" / "final.pt"), dest
+        )
 
     row = results.summary(dest)
     steps, means = results.read_evaluations(dest / "log.csv")
@@ -296,8 +297,10 @@ def test_evaluation_spread_by_hand(tmp_path):
     means = [10, 20, 30, 40, 50, 60, 5, 80, 70, 90]
     stds = [1, 1, 1, 1, 1, 2, 3, 4, 5, 6]
     rows = ["step,episode,episode_return,eval_mean,eval_std"]
-    rows += [f"{100 * (i + 1)},{i},,{m},{s}"
-             for i, (m, s) in enumerate(zip(means, stds, strict=True))]
+    rows += [
+        f"{100 * (i + 1)},{i},,{m},{s}"
+        for i, (m, s) in enumerate(zip(means, stds, strict=True))
+    ]
     rows.insert(3, "250,9,12.5,,")  # a training row: not an evaluation
     (folder / "log.csv").write_text("\n".join(rows) + "\n")
     spread = results.evaluation_spread(folder, after=600)
@@ -433,9 +436,20 @@ def test_the_publish_command_writes_the_note(
     run_dir, _ = finished_run
     monkeypatch.setattr(results, "results_root", lambda: tmp_path)
     code = results.main(
-        ["publish", str(run_dir), "--name", "cli-s0", "--command", "cmd",
-         "--commit", "def456", "--video-seconds", "0.5",
-         "--note", "one torch thread, a second run beside it"]
+        [
+            "publish",
+            str(run_dir),
+            "--name",
+            "cli-s0",
+            "--command",
+            "cmd",
+            "--commit",
+            "def456",
+            "--video-seconds",
+            "0.5",
+            "--note",
+            "one torch thread, a second run beside it",
+        ]
     )
     info = json.loads((tmp_path / "cli-s0" / "run.json").read_text())
     assert code == 0 and info["command"] == "cmd"

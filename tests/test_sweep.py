@@ -343,8 +343,9 @@ def test_estimates_prefer_the_wall_time_of_like_runs(tmp_path):
     _fake_run(tmp_path, "c", hopper, 50.0, algo="ddpg")
     _fake_run(tmp_path, "d", hopper, 50.0, noisy=True)
     _fake_run(tmp_path, "e", hopper, 50.0, hidden=[64, 64])
-    _fake_run(tmp_path, "f", hopper, 50.0,
-              command="rlteach train sac --seeds 0,1,2")
+    _fake_run(
+        tmp_path, "f", hopper, 50.0, command="rlteach train sac --seeds 0,1,2"
+    )
     _fake_run(tmp_path, "f2", hopper, 50.0)
     run = json.loads((tmp_path / "f2" / "run.json").read_text())
     run["seeds_in_process"] = 3
