@@ -36,7 +36,7 @@ import platform
 import re
 import shutil
 import subprocess
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -563,6 +563,19 @@ def complete_runs(entry: str) -> list[Path]:
         if (f / "log.csv").is_file()
         and (f / "checkpoints" / "final.pt").is_file()
     ]
+
+
+def every_seed(entry: str, by_run: Mapping[str, Any]) -> list | None:
+    """``by_run``'s values for each seed of sweep ``entry``, in seed order,
+    or None while one of them is missing.
+
+    ``by_run`` maps run names (``"ddpg-hopper-s0"``) to what a chapter
+    computed from each run; a chapter whose text describes all of an
+    entry's seeds asserts on them only when this returns a list."""
+    names = [spec.name for spec in sweep_entry(entry)[1]]
+    if all(name in by_run for name in names):
+        return [by_run[name] for name in names]
+    return None
 
 
 def claims_table(claims: Sequence[Sequence[Any]]) -> str:

@@ -406,6 +406,18 @@ def test_a_pending_entry_states_its_seeds(monkeypatch, tmp_path):
     assert "1,000,000 steps, seeds 0, 1, 2;" in said[1]
 
 
+def test_every_seed_waits_for_all_of_an_entrys_seeds():
+    names = [spec.name for spec in results.sweep_entry("ddpg-hopper")[1]]
+    assert len(names) == 3
+    by_run = {name: i for i, name in enumerate(reversed(names))}
+    by_run["ddpg-ant-s0"] = -1  # another entry's run is ignored
+    assert results.every_seed("ddpg-hopper", by_run) == [2, 1, 0]
+    del by_run[names[1]]
+    assert results.every_seed("ddpg-hopper", by_run) is None
+    with pytest.raises(RLTeachError, match="no sweep entry"):
+        results.every_seed("ddpg-hoper", by_run)
+
+
 def test_the_pending_table_says_what_each_estimate_is_from(tmp_path):
     from rlteach import sweep
     from rlteach.training.run import config_to_dict
