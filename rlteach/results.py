@@ -797,6 +797,8 @@ def publish(
     video_seconds: float = 15.0,
     progress: bool = False,
     note: str | None = None,
+    wall_seconds: float | None = None,
+    wall_note: str | None = None,
 ) -> Path:
     """Copy a finished run's small artifacts into ``results/<name>/``.
 
@@ -808,7 +810,22 @@ def publish(
     and run.json (with ``note``, e.g. what else shared the machine, when
     given). Refuses a run without ``final.pt`` (unfinished) or a file
     over 20 MB.
+
+    The wall time is read from the files: ``config.json`` written at the
+    start, ``final.pt`` at the end. A resumed run rewrites ``config.json``
+    when it starts again, so for one that ran in pieces pass
+    ``wall_seconds`` (the pieces' sum) with ``wall_note`` saying how it
+    was measured; run.json then states both.
     """
+    require(
+        (wall_seconds is None) == (wall_note is None),
+        "give the wall time together with a note on how it was measured "
+        "(--wall-seconds and --wall-note)",
+    )
+    require(
+        wall_seconds is None or wall_seconds > 0,
+        f"wall_seconds must be > 0, got {wall_seconds}",
+    )
     src = Path(run_dir)
     final = src / "checkpoints" / "final.pt"
     require(
@@ -869,6 +886,8 @@ def publish(
     started = (src / "config.json").stat().st_mtime
     finished = final.stat().st_mtime
     wall = max(finished - started, 1e-9)
+    if wall_seconds is not None:
+        wall = float(wall_seconds)
     steps, means = read_evaluations(dest / "log.csv")
     info = {
         "name": name,
@@ -878,8 +897,9 @@ def publish(
         "started": _iso(started),
         "finished": _iso(finished),
         "wall_seconds": round(wall, 3),
-        "wall_time_note": "from config.json written at the start to "
-        "final.pt written at the end",
+        "wall_time_note": wall_note
+        or "from config.json written at the start to final.pt written "
+        "at the end",
         "steps": int(ckpt.get("step", config["total_steps"])),
         "steps_per_second": round(int(ckpt.get("step", 0)) / wall, 1),
         "threads": config.get("threads"),
@@ -927,6 +947,18 @@ def _parser() -> argparse.ArgumentParser:
         default=None,
         help="a line for run.json, e.g. what else shared the machine",
     )
+    pub.add_argument(
+        "--wall-seconds",
+        type=float,
+        default=None,
+        help="the run's wall time, for a run that resumed (its "
+        "config.json dates the last start only); with --wall-note",
+    )
+    pub.add_argument(
+        "--wall-note",
+        default=None,
+        help="how --wall-seconds was measured",
+    )
     sub.add_parser("list", help="print the table of results/")
     return p
 
@@ -942,6 +974,8 @@ def main(argv: list[str] | None = None) -> int:
             commit=args.commit,
             video_seconds=args.video_seconds,
             note=args.note,
+            wall_seconds=args.wall_seconds,
+            wall_note=args.wall_note,
         )
         print(f"wrote {dest}")
         return 0

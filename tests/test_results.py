@@ -102,6 +102,35 @@ def test_publish_refuses_an_unfinished_run(finished_run, tmp_path):
     assert not (tmp_path / "r").exists()
 
 
+def test_a_resumed_run_is_published_with_its_measured_wall_time(
+    finished_run, tmp_path
+):
+    run_dir, _ = finished_run
+    with pytest.raises(RLTeachError, match="--wall-note"):
+        results.publish(
+            run_dir, "x", "cmd", root=tmp_path / "r", wall_seconds=80.0
+        )
+    with pytest.raises(RLTeachError, match="must be > 0"):
+        results.publish(
+            run_dir, "x", "cmd", root=tmp_path / "r", wall_seconds=0.0,
+            wall_note="two pieces",
+        )  # fmt: skip
+    assert not (tmp_path / "r").exists()
+    dest = results.publish(
+        run_dir,
+        "resumed-s0",
+        "cmd",
+        root=tmp_path / "r",
+        video_seconds=0.5,
+        wall_seconds=80.0,
+        wall_note="two pieces, 50 s and 30 s",
+    )
+    info = json.loads((dest / "run.json").read_text())
+    assert info["wall_seconds"] == 80.0
+    assert info["steps_per_second"] == 5.0  # 400 steps in 80 s
+    assert info["wall_time_note"] == "two pieces, 50 s and 30 s"
+
+
 def test_a_partial_folder_is_listed_as_partial(finished_run, tmp_path):
     run_dir, _ = finished_run
     folder = tmp_path / "r" / "partial-s0"
