@@ -894,7 +894,8 @@ def publish(
         "algo": ckpt.get("algo", ""),
         "command": command,
         "commit": commit if commit is not None else git_commit(),
-        "started": _iso(started),
+        # a resumed run's config.json dates its last start, not its first
+        "started" if wall_seconds is None else "last_started": _iso(started),
         "finished": _iso(finished),
         "wall_seconds": round(wall, 3),
         "wall_time_note": wall_note

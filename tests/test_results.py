@@ -129,6 +129,7 @@ def test_a_resumed_run_is_published_with_its_measured_wall_time(
     assert info["wall_seconds"] == 80.0
     assert info["steps_per_second"] == 5.0  # 400 steps in 80 s
     assert info["wall_time_note"] == "two pieces, 50 s and 30 s"
+    assert "last_started" in info and "started" not in info
 
 
 def test_a_partial_folder_is_listed_as_partial(finished_run, tmp_path):
