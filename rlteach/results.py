@@ -824,7 +824,7 @@ def publish(
     )
     require(
         wall_seconds is None or wall_seconds > 0,
-        f"wall_seconds must be > 0, got {wall_seconds}",
+        f"the wall time (--wall-seconds) must be > 0, got {wall_seconds}",
     )
     src = Path(run_dir)
     final = src / "checkpoints" / "final.pt"
