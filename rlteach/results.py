@@ -811,11 +811,13 @@ def publish(
     given). Refuses a run without ``final.pt`` (unfinished) or a file
     over 20 MB.
 
-    The wall time is read from the files: ``config.json`` written at the
-    start, ``final.pt`` at the end. A resumed run rewrites ``config.json``
-    when it starts again, so for one that ran in pieces pass
-    ``wall_seconds`` (the pieces' sum) with ``wall_note`` saying how it
-    was measured; run.json then states both.
+    The wall time of a run that ran in one process is read from the
+    files: ``config.json`` written at the start, ``final.pt`` at the end.
+    A resumed run rewrites ``config.json`` when it starts again; its wall
+    time is the sum its checkpoints carry
+    (:class:`~rlteach.training.checkpoint.WallClock`). For a run resumed
+    from a checkpoint without that sum, pass ``wall_seconds`` (measured
+    otherwise) with ``wall_note`` saying how; run.json then states both.
     """
     require(
         (wall_seconds is None) == (wall_note is None),
@@ -841,6 +843,7 @@ def publish(
 
     ckpt = load_checkpoint(final)
     require("replay" not in ckpt, f"{final} holds a replay buffer")
+    wall, wall_note, resumed = _wall_time(src, ckpt, wall_seconds, wall_note)
     dest = Path(root or results_root()) / name
     (dest / "checkpoints").mkdir(parents=True, exist_ok=True)
     config = json.loads((src / "config.json").read_text())
@@ -884,10 +887,6 @@ def publish(
     render.write_video(roll, dest / "video.mp4", fps=roll.fps or fps)
 
     started = (src / "config.json").stat().st_mtime
-    finished = final.stat().st_mtime
-    wall = max(finished - started, 1e-9)
-    if wall_seconds is not None:
-        wall = float(wall_seconds)
     steps, means = read_evaluations(dest / "log.csv")
     info = {
         "name": name,
@@ -895,14 +894,13 @@ def publish(
         "command": command,
         "commit": commit if commit is not None else git_commit(),
         # a resumed run's config.json dates its last start, not its first
-        "started" if wall_seconds is None else "last_started": _iso(started),
-        "finished": _iso(finished),
+        "last_started" if resumed else "started": _iso(started),
+        "finished": _iso(final.stat().st_mtime),
         "wall_seconds": round(wall, 3),
-        "wall_time_note": wall_note
-        or "from config.json written at the start to final.pt written "
-        "at the end",
+        "wall_time_note": wall_note,
         "steps": int(ckpt.get("step", config["total_steps"])),
         "steps_per_second": round(int(ckpt.get("step", 0)) / wall, 1),
+        "pieces": ckpt.get("pieces"),
         "threads": config.get("threads"),
         "device": config.get("device", "cpu"),
         "machine": machine(),
@@ -919,6 +917,39 @@ def publish(
             f"{path} is over 20 MB",
         )
     return dest
+
+
+def _wall_time(
+    src: Path,
+    ckpt: dict,
+    wall_seconds: float | None,
+    wall_note: str | None,
+) -> tuple[float, str, bool]:
+    """A finished run's wall time, how it was measured, and whether the
+    run resumed (see :func:`publish`)."""
+    if wall_seconds is not None:
+        return float(wall_seconds), str(wall_note), True
+    final = src / "checkpoints" / "final.pt"
+    pieces = int(ckpt.get("pieces", 1))
+    if pieces == 1:
+        wall = final.stat().st_mtime - (src / "config.json").stat().st_mtime
+        note = (
+            "from config.json written at the start to final.pt written "
+            "at the end"
+        )
+        return max(wall, 1e-9), note, False
+    carried = ckpt.get("wall_seconds")
+    require(
+        carried is not None,
+        f"{final} ran in {pieces} pieces and resumed from a checkpoint "
+        "that does not carry its wall time: give the measured wall time "
+        "(--wall-seconds and --wall-note)",
+    )
+    note = (
+        f"the sum of the {pieces} processes' wall times, each up to the "
+        "checkpoint the next one resumed from, carried in the checkpoints"
+    )
+    return float(carried), note, True
 
 
 def _iso(timestamp: float) -> str:

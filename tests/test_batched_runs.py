@@ -68,6 +68,12 @@ def final_params(result):
             for r in result]  # fmt: skip
 
 
+def wall_times(result, name):
+    """(wall_seconds, pieces) of each seed's checkpoint ``name``."""
+    ckpts = [load_checkpoint(r.run_dir / "checkpoints" / name) for r in result]
+    return [(c["wall_seconds"], c["pieces"]) for c in ckpts]
+
+
 def assert_states_equal(a, b):
     if isinstance(a, dict):
         assert a.keys() == b.keys()
@@ -98,6 +104,7 @@ def test_killed_and_resumed_batched_run_is_bitwise_the_same(tmp_path, algo):
     assert not (part[0].run_dir / "checkpoints/final.pt").exists()
     resumed = train(cfg("split"), seeds=[0, 2], resume=True)
     assert [r.steps for r in resumed] == [240, 240]
+    assert [p for _, p in wall_times(resumed, "final.pt")] == [2, 2]
     assert run_logs_without_speed(whole) == run_logs_without_speed(resumed)
     for a, b in zip(final_params(whole), final_params(resumed), strict=True):
         assert_states_equal(a, b)
@@ -225,10 +232,16 @@ def test_dqn_rainbow_seeds_resume_bitwise(tmp_path):
         tiny_dqn(tmp_path, "split", **flags), seeds=[1, 2], stop_at=173
     )
     assert [r.steps for r in part] == [173, 173]
+    part_wall = wall_times(part, "last.pt")
     resumed = dqn.train(
         tiny_dqn(tmp_path, "split", **flags), seeds=[1, 2], resume=True
     )
     assert run_logs_without_speed(whole) == run_logs_without_speed(resumed)
+    # every seed's checkpoint carries the process's wall time, both pieces
+    assert [p for _, p in part_wall] == [1, 1]
+    resumed_wall = wall_times(resumed, "final.pt")
+    assert [p for _, p in resumed_wall] == [2, 2]
+    assert resumed_wall[0][0] > part_wall[0][0] > 0
     for a, b in zip(final_params(whole), final_params(resumed), strict=True):
         assert_states_equal(a, b)
     a, b = (load_agent(r.run_dir) for r in whole)

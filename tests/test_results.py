@@ -11,7 +11,11 @@ import torch
 from rlteach import results
 from rlteach.agents import load_agent, sac
 from rlteach.errors import RLTeachError
-from rlteach.training.checkpoint import load_checkpoint, require_trainable
+from rlteach.training.checkpoint import (
+    load_checkpoint,
+    require_trainable,
+    save_checkpoint,
+)
 from tests.continuous import tiny
 
 
@@ -130,6 +134,51 @@ def test_a_resumed_run_is_published_with_its_measured_wall_time(
     assert info["steps_per_second"] == 5.0  # 400 steps in 80 s
     assert info["wall_time_note"] == "two pieces, 50 s and 30 s"
     assert "last_started" in info and "started" not in info
+
+
+def test_a_resumed_run_carries_its_wall_time_into_run_json(tmp_path):
+    """Each checkpoint carries the wall time spent so far: a run resumed
+    once is published with both processes' time, not the last one's."""
+    cfg = tiny(sac, tmp_path, total_steps=400, checkpoint_every=100)
+    sac.train(cfg, stop_at=150)
+    run_dir = cfg.default_run_dir()
+    first = load_checkpoint(run_dir / "checkpoints" / "last.pt")
+    assert first["pieces"] == 1 and first["wall_seconds"] > 0
+    sac.train(cfg, resume=True)
+    final = load_checkpoint(run_dir / "checkpoints" / "final.pt")
+    assert final["pieces"] == 2
+    assert final["wall_seconds"] > first["wall_seconds"]
+    dest = results.publish(
+        run_dir, "resumed-s0", "cmd", root=tmp_path / "r", video_seconds=0.5
+    )
+    info = json.loads((dest / "run.json").read_text())
+    assert info["wall_seconds"] == round(final["wall_seconds"], 3)
+    assert info["pieces"] == 2
+    assert info["wall_time_note"].startswith("the sum of the 2 processes'")
+    assert "last_started" in info and "started" not in info
+
+
+def test_a_run_resumed_from_a_checkpoint_without_wall_time_needs_it_given(
+    tmp_path,
+):
+    cfg = tiny(sac, tmp_path, total_steps=400, checkpoint_every=100)
+    sac.train(cfg, stop_at=150)
+    last = cfg.default_run_dir() / "checkpoints" / "last.pt"
+    older = load_checkpoint(last)  # as checkpoints were before the count
+    for key in ("rlteach_format", "wall_seconds", "pieces"):
+        del older[key]
+    save_checkpoint(last, older)
+    sac.train(cfg, resume=True)
+    final = load_checkpoint(cfg.default_run_dir() / "checkpoints/final.pt")
+    assert final["wall_seconds"] is None and final["pieces"] == 2
+    with pytest.raises(RLTeachError, match="does not carry its wall time"):
+        results.publish(cfg.default_run_dir(), "x", "cmd", root=tmp_path / "r")
+    assert not (tmp_path / "r").exists()
+    dest = results.publish(
+        cfg.default_run_dir(), "x", "cmd", root=tmp_path / "r",
+        video_seconds=0.5, wall_seconds=12.5, wall_note="measured by hand",
+    )  # fmt: skip
+    assert json.loads((dest / "run.json").read_text())["wall_seconds"] == 12.5
 
 
 def test_a_partial_folder_is_listed_as_partial(finished_run, tmp_path):

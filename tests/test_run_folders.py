@@ -126,9 +126,14 @@ def test_a_field_added_after_the_checkpoint_resumes_at_its_default():
 def test_dqn_resume_without_replay_at_n3_refills(tmp_path):
     cfg = tiny(tmp_path, total_steps=500, n_step=3, checkpoint_every=100)
     dqn.train(cfg, stop_at=250)
+    first = load_checkpoint(cfg.default_run_dir() / "checkpoints/last.pt")
     record = dqn.train(cfg, resume=True)
     assert record.steps == 500
     assert record.agent.gradient_steps > 0
+    # the wall time of both processes, carried from checkpoint to checkpoint
+    final = load_checkpoint(cfg.default_run_dir() / "checkpoints/final.pt")
+    assert (first["pieces"], final["pieces"]) == (1, 2)
+    assert final["wall_seconds"] > first["wall_seconds"] > 0
 
 
 def test_sac_resume_without_replay_at_n2_refills(tmp_path):

@@ -44,7 +44,7 @@ from rlteach.training.batched import (
     stack_batches,
     stop_diverged,
 )
-from rlteach.training.checkpoint import save_checkpoint
+from rlteach.training.checkpoint import WallClock, save_checkpoint
 from rlteach.training.divergence import DivergenceGuard
 from rlteach.training.evaluate import evaluate_episodes
 from rlteach.training.progress import progress_bar
@@ -267,6 +267,7 @@ def train_dqn_seeds(
         torch.set_num_threads(cfg.threads)
     streams = Streams()
     lanes: list[_Lane] = []
+    clock = WallClock()
     try:
         for k, seed in enumerate(seeds):
             cfg_k = dataclasses.replace(
@@ -307,7 +308,7 @@ def train_dqn_seeds(
             lane.run.prepare(resume, overwrite)
         step, pending = 0, {}
         if resume:
-            step, pending = _resume(lanes, streams)
+            step, pending = _resume(lanes, streams, clock)
         learner = BatchedDQN([lane.agent for lane in lanes], streams)
         for lane in lanes:
             if not resume:
@@ -318,7 +319,7 @@ def train_dqn_seeds(
                 lane.replay_episode(pending[lane.k])
             else:
                 lane.reset()
-        return _loop(cfg, seeds, lanes, learner, streams, step, stop_at)
+        return _loop(cfg, seeds, lanes, learner, streams, step, stop_at, clock)
     finally:
         for lane in lanes:
             if lane.log is not None:
@@ -327,8 +328,10 @@ def train_dqn_seeds(
             lane.eval_env.close()
 
 
-def _resume(lanes: list[_Lane], streams: Streams) -> tuple[int, dict]:
-    step, ckpts = resume_lanes(lanes, "dqn", streams)
+def _resume(
+    lanes: list[_Lane], streams: Streams, clock: WallClock
+) -> tuple[int, dict]:
+    step, ckpts = resume_lanes(lanes, "dqn", streams, clock)
     pending = {}
     for lane, ckpt in zip(lanes, ckpts, strict=True):
         pending[lane.k] = ckpt["episode_actions"].tolist()
@@ -339,7 +342,9 @@ def _resume(lanes: list[_Lane], streams: Streams) -> tuple[int, dict]:
     return step, pending
 
 
-def _save(lane: _Lane, step: int, torch_rng, final: bool = False) -> None:
+def _save(
+    lane: _Lane, step: int, torch_rng, wall: dict, final: bool = False
+) -> None:
     agent, cfg = lane.agent, lane.cfg
     payload = {
         "algo": "dqn",
@@ -359,6 +364,7 @@ def _save(lane: _Lane, step: int, torch_rng, final: bool = False) -> None:
         ),
         "n_updates": lane.metrics.n,
         "finished": lane.finished,
+        **wall,  # the process's wall time so far (WallClock)
     }
     if cfg.save_replay:
         payload["replay"] = lane.replay.state_dict()
@@ -368,7 +374,9 @@ def _save(lane: _Lane, step: int, torch_rng, final: bool = False) -> None:
         save_checkpoint(lane.run.checkpoints / "final.pt", payload)
 
 
-def _loop(cfg, seeds, lanes, learner, streams, step, stop_at) -> SeedRuns:
+def _loop(
+    cfg, seeds, lanes, learner, streams, step, stop_at, clock
+) -> SeedRuns:
     t0, t0_step = time.perf_counter(), step
     every = cfg.checkpoint_every
     next_ckpt = (step // every + 1) * every
@@ -379,8 +387,9 @@ def _loop(cfg, seeds, lanes, learner, streams, step, stop_at) -> SeedRuns:
 
     def save_all(which, final: bool = False) -> None:
         learner.sync()
+        wall = clock.state()
         for lane in which:
-            _save(lane, step, streams.states[lane.k], final)
+            _save(lane, step, streams.states[lane.k], wall, final)
 
     def beta(lane, row):
         if cfg.prioritized:

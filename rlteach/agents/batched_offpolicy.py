@@ -45,7 +45,7 @@ from rlteach.training.batched import (
     stack_batches,
     stop_diverged,
 )
-from rlteach.training.checkpoint import save_checkpoint
+from rlteach.training.checkpoint import WallClock, save_checkpoint
 from rlteach.training.divergence import DivergenceGuard
 from rlteach.training.evaluate import evaluate_episodes
 from rlteach.training.progress import progress_bar
@@ -534,6 +534,7 @@ def train_seeds(
 
     streams = Streams()
     lanes: list[_Lane] = []
+    clock = WallClock()
     try:
         for k, seed in enumerate(seeds):
             cfg_k = dataclasses.replace(
@@ -558,7 +559,7 @@ def train_seeds(
             lane.run.prepare(resume, overwrite)
         step, pending = 0, {}
         if resume:
-            step, pending = _resume(lanes, streams)
+            step, pending = _resume(lanes, streams, clock)
         learner = batched_cls([lane.agent for lane in lanes], streams)
         for lane in lanes:
             if not resume:
@@ -572,7 +573,7 @@ def train_seeds(
                 lane.replay_episode(pending[lane.k])
             else:
                 lane.reset()
-        return _loop(cfg, seeds, lanes, learner, streams, step, stop_at)
+        return _loop(cfg, seeds, lanes, learner, streams, step, stop_at, clock)
     finally:
         for lane in lanes:
             if lane.log is not None:
@@ -581,8 +582,10 @@ def train_seeds(
             lane.eval_env.close()
 
 
-def _resume(lanes: list[_Lane], streams: Streams) -> tuple[int, dict]:
-    step, ckpts = resume_lanes(lanes, lanes[0].algo, streams)
+def _resume(
+    lanes: list[_Lane], streams: Streams, clock: WallClock
+) -> tuple[int, dict]:
+    step, ckpts = resume_lanes(lanes, lanes[0].algo, streams, clock)
     pending = {}
     for lane, ckpt in zip(lanes, ckpts, strict=True):
         pending[lane.k] = list(ckpt["episode_actions"].numpy())
@@ -591,7 +594,7 @@ def _resume(lanes: list[_Lane], streams: Streams) -> tuple[int, dict]:
     return step, pending
 
 
-def _save(lane: _Lane, step: int, final: bool = False) -> None:
+def _save(lane: _Lane, step: int, wall: dict, final: bool = False) -> None:
     agent, cfg = lane.agent, lane.cfg
     actions = (
         np.stack(lane.actions)
@@ -617,6 +620,7 @@ def _save(lane: _Lane, step: int, final: bool = False) -> None:
         "metric_sum": lane.metric_sum.cpu(),
         "n_updates": lane.n_updates,
         "finished": lane.finished,
+        **wall,  # the process's wall time so far (WallClock)
     }
     if cfg.save_replay:
         payload["replay"] = lane.replay.state_dict()
@@ -626,7 +630,9 @@ def _save(lane: _Lane, step: int, final: bool = False) -> None:
         save_checkpoint(lane.run.checkpoints / "final.pt", payload)
 
 
-def _loop(cfg, seeds, lanes, learner, streams, step, stop_at) -> SeedRuns:
+def _loop(
+    cfg, seeds, lanes, learner, streams, step, stop_at, clock
+) -> SeedRuns:
     t0, t0_step, eval_seconds = time.perf_counter(), step, 0.0
     speed = 0.0
     start_updates = max(cfg.learning_starts, cfg.batch_size - 1)
@@ -670,9 +676,10 @@ def _loop(cfg, seeds, lanes, learner, streams, step, stop_at) -> SeedRuns:
 
     def save_all(which, final: bool = False) -> None:
         learner.sync()
+        wall = clock.state()
         for lane in which:
             lane.torch_rng = streams.states[lane.k]
-            _save(lane, step, final)
+            _save(lane, step, wall, final)
 
     for lane in lanes:
         lane.live = not lane.finished

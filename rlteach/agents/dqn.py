@@ -36,6 +36,7 @@ from rlteach.replay.prioritized import PrioritizedReplay
 from rlteach.replay.uniform import UniformReplay
 from rlteach.training.checkpoint import (
     Resumed,
+    WallClock,
     complete_weights_only,
     generator_state,
     load_checkpoint,
@@ -690,6 +691,7 @@ def train(
     cfg.validate()
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
+    clock = WallClock()
     streams = seed_streams(cfg.seed)
     env = make_env(
         cfg.env_id,
@@ -710,7 +712,9 @@ def train(
 
     run = RunDir(cfg.default_run_dir())
     run.prepare(resume, overwrite)
-    at = resume_run(run, ALGO, cfg, agent, replay) if resume else Resumed()
+    at = Resumed()
+    if resume:
+        at = resume_run(run, ALGO, cfg, agent, replay, clock)
     step, episode, refill_until = at.step, at.episode, at.refill_until
     eval_steps, eval_means = at.eval_steps, at.eval_means
     run.create(config_to_dict(cfg))
@@ -731,6 +735,7 @@ def train(
             "episode": episode,
             "eval_steps": eval_steps,
             "eval_means": eval_means,
+            **clock.state(),
         }
 
     def save(final: bool = False) -> None:

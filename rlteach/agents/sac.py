@@ -53,6 +53,7 @@ from rlteach.nets.modes import frozen, training_mode
 from rlteach.replay.uniform import UniformReplay
 from rlteach.training.checkpoint import (
     Resumed,
+    WallClock,
     complete_weights_only,
     generator_state,
     load_checkpoint,
@@ -684,11 +685,14 @@ def train_loop(
     ``steps_per_sec`` counts training wall time only, evaluations
     excluded.
     """
+    clock = WallClock()
     replay = make_replay(cfg, agent.obs_dim, agent.act_dim)
     streams = seed_streams(cfg.seed)
     run = RunDir(default_run_dir(algo, cfg))
     run.prepare(resume, overwrite)
-    at = resume_run(run, algo, cfg, agent, replay) if resume else Resumed()
+    at = Resumed()
+    if resume:
+        at = resume_run(run, algo, cfg, agent, replay, clock)
     step, episode = at.step, at.episode
     eval_steps, eval_means = at.eval_steps, at.eval_means
     start_updates = max(
@@ -716,6 +720,7 @@ def train_loop(
             "episode": episode,
             "eval_steps": eval_steps,
             "eval_means": eval_means,
+            **clock.state(),
         }
 
     def save(final: bool = False) -> None:

@@ -38,7 +38,7 @@ from torch import Tensor, nn
 from torch.utils._pytree import tree_flatten, tree_unflatten
 
 from rlteach.errors import RLTeachError, require
-from rlteach.training.checkpoint import load_checkpoint
+from rlteach.training.checkpoint import WallClock, load_checkpoint
 from rlteach.training.run import (
     check_resume_config,
     config_defaults,
@@ -290,7 +290,10 @@ def stop_diverged(
 
 
 def resume_lanes(
-    lanes: Sequence[Any], algo: str, streams: Streams
+    lanes: Sequence[Any],
+    algo: str,
+    streams: Streams,
+    clock: WallClock | None = None,
 ) -> tuple[int, list[dict]]:
     """Load each seed's last checkpoint into its lane and cut its log back
     to the checkpoint's step.
@@ -299,7 +302,8 @@ def resume_lanes(
     ``agent``, ``replay``, and the episode and evaluation counters). What
     every batched learner saves is restored here: the agent, the replay
     when it was saved, the seed's torch stream, the episode number, the
-    evaluation history and whether the seed has finished. The
+    evaluation history and whether the seed has finished (and the wall
+    time so far, in ``clock``). The
     checkpoints are returned, one per lane, for what is the learner's own
     (its running metric sums, its episode's actions). The config check is
     the single-seed one (:func:`check_resume_config`): paths, progress and
@@ -346,6 +350,8 @@ def resume_lanes(
     step = steps.pop()
     for lane in lanes:
         truncate_log(lane.run.log_path, step)
+    if clock is not None:  # one process saved them all: one wall time
+        clock.carry(ckpts[0])
     return step, ckpts
 
 

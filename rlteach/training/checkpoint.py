@@ -12,6 +12,7 @@ from __future__ import annotations
 import io
 import pickle
 import random
+import time
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -230,6 +231,37 @@ def require_trainable(ckpt: dict[str, Any], path: Path | str) -> None:
         )
 
 
+class WallClock:
+    """The wall time a run has cost, summed over the processes that ran it.
+
+    A run that resumes starts a new process. Each checkpoint carries the
+    seconds spent up to it (``wall_seconds``, counted from the trainer's
+    start, evaluations included) and how many processes ran the run so far
+    (``pieces``); a resumed run goes on counting from there. What a killed
+    process ran past its last checkpoint is done again, and not counted.
+    A run resumed from a checkpoint that has no ``wall_seconds`` (written
+    before checkpoints carried it) has an unknown cost: None.
+    """
+
+    def __init__(self) -> None:
+        self._t0 = time.perf_counter()
+        self.before: float | None = 0.0
+        self.pieces = 1
+
+    def carry(self, ckpt: dict[str, Any]) -> None:
+        """Go on with the count of the process that saved ``ckpt``."""
+        before = ckpt.get("wall_seconds")
+        self.before = None if before is None else float(before)
+        self.pieces = int(ckpt.get("pieces", 1)) + 1
+
+    def state(self) -> dict[str, Any]:
+        """The two checkpoint entries, as of now."""
+        spent = None
+        if self.before is not None:
+            spent = self.before + time.perf_counter() - self._t0
+        return {"wall_seconds": spent, "pieces": self.pieces}
+
+
 @dataclass
 class Resumed:
     """Where a resumed single-seed run picks up (:func:`resume_run`)."""
@@ -244,11 +276,17 @@ class Resumed:
 
 
 def resume_run(
-    run: RunDir, algo: str, cfg: Any, agent: Any, replay: Any
+    run: RunDir,
+    algo: str,
+    cfg: Any,
+    agent: Any,
+    replay: Any,
+    clock: WallClock | None = None,
 ) -> Resumed:
     """Load ``run``'s last checkpoint into ``agent`` and ``replay`` (when
     it holds the replay), restore the random generators, cut ``log.csv``
-    back to the checkpoint's step, and say where the run picks up.
+    back to the checkpoint's step, carry its wall time on in ``clock``,
+    and say where the run picks up.
 
     The checkpoint must be ``algo``'s and written with a config that
     computes the same run (:func:`check_resume_config`).
@@ -262,6 +300,8 @@ def resume_run(
     )
     agent.load_state_dict(ckpt["agent"], path)
     set_rng_state(ckpt["rng"])
+    if clock is not None:
+        clock.carry(ckpt)
     resumed = Resumed(
         step=step,
         episode=int(ckpt["episode"]),
