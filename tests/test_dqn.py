@@ -349,3 +349,46 @@ def test_a_weights_only_checkpoint_missing_a_weight_is_refused(tmp_path):
     path = save_checkpoint(tmp_path / "broken.pt", small)
     with pytest.raises(RLTeachError, match="does not match"):
         load_agent(path)
+
+
+class _Clock:
+    """A stand-in for the ``time`` module: a millisecond per reading, and
+    a thousand seconds per evaluation."""
+
+    def __init__(self):
+        self.now = 0.0
+
+    def perf_counter(self):
+        self.now += 1e-3
+        return self.now
+
+
+@pytest.mark.parametrize("seeds", [None, [0, 1]])
+def test_steps_per_second_leaves_the_evaluations_out(
+    tmp_path, monkeypatch, seeds
+):
+    """As SAC's do, DQN's steps/s (the log's and the record's) count the
+    training time only: with evaluations that take 1,000 s each on the
+    trainer's clock, the speed stays far above 300 steps per 2,000 s."""
+    from rlteach.agents import batched_dqn
+
+    clock = _Clock()
+    module = dqn if seeds is None else batched_dqn
+    evaluate = module.evaluate_episodes
+
+    def slow_evaluation(*args, **kwargs):
+        clock.now += 1_000.0
+        return evaluate(*args, **kwargs)
+
+    monkeypatch.setattr(module, "time", clock)
+    monkeypatch.setattr(module, "evaluate_episodes", slow_evaluation)
+    record = dqn.train(tiny(tmp_path), seeds=seeds)
+    records = [record] if seeds is None else record
+    assert clock.now > 2_000  # two evaluations ran on the trainer's clock
+    for rec in records:
+        assert rec.eval_steps == [150, 300]
+        assert rec.steps_per_second > 1.0
+        rows = read_log(rec.run_dir / "log.csv")
+        after = [float(r["steps_per_sec"]) for r in rows
+                 if r["steps_per_sec"] and int(r["step"]) > 150]  # fmt: skip
+        assert after and min(after) > 1.0  # rows after an evaluation

@@ -377,7 +377,7 @@ def _save(
 def _loop(
     cfg, seeds, lanes, learner, streams, step, stop_at, clock
 ) -> SeedRuns:
-    t0, t0_step = time.perf_counter(), step
+    t0, t0_step, eval_seconds = time.perf_counter(), step, 0.0
     every = cfg.checkpoint_every
     next_ckpt = (step // every + 1) * every
     bar = progress_bar(
@@ -440,7 +440,7 @@ def _loop(
         if cfg.target_update == "hard" and step % cfg.target_update_every == 0:
             learner.hard_update()
 
-        elapsed = time.perf_counter() - t0
+        elapsed = time.perf_counter() - t0 - eval_seconds
         speed = (step - t0_step) / elapsed if elapsed > 0 else 0.0
         for lane in live:
             if not lane.live:
@@ -456,6 +456,7 @@ def _loop(
                 lane.reset()
             if cfg.eval_episodes and step % cfg.eval_every == 0:
                 agent = lane.agent
+                t = time.perf_counter()
                 with streams.use(lane.k):
                     result = evaluate_episodes(
                         lane.eval_env,
@@ -466,6 +467,7 @@ def _loop(
                         epsilon=cfg.eval_epsilon,
                         rng=lane.seeds.eval_rng(),
                     )
+                eval_seconds += time.perf_counter() - t
                 mean = result.mean
                 lane.eval_steps.append(step)
                 lane.eval_means.append(mean)
@@ -494,7 +496,7 @@ def _loop(
                 lane.finished, lane.live = True, False
                 lane.stop_step = step
                 save_all([lane], final=True)
-    elapsed = time.perf_counter() - t0
+    elapsed = time.perf_counter() - t0 - eval_seconds
     rate = (step - t0_step) / elapsed if elapsed > 0 else math.nan
     records = [
         RunRecord(

@@ -678,7 +678,9 @@ def train(
     at the first episode end at or after that step, with a checkpoint, as
     if the run had been interrupted there: resume it later. A folder that
     already holds a run is refused unless ``resume`` or ``overwrite``
-    (which empties it first).
+    (which empties it first). ``steps_per_sec`` (in the log and the
+    record) counts training wall time only, evaluations excluded, as
+    SAC's does.
 
     With ``seeds``, K learners train in this process as one batched
     computation, one run folder each
@@ -759,7 +761,7 @@ def train(
     bar = progress_bar(
         cfg.total_steps, step, f"dqn {cfg.env_id}", disable=not cfg.progress
     )
-    t0, t0_step = time.perf_counter(), step
+    t0, t0_step, eval_seconds = time.perf_counter(), step, 0.0
     speed, checkpoint_due, solved = 0.0, False, False
     while step < cfg.total_steps:
         eps = agent.epsilon(step)
@@ -794,7 +796,7 @@ def train(
         if episode_ended:
             episode += 1
             recent.append(ep_return)
-            elapsed = time.perf_counter() - t0
+            elapsed = time.perf_counter() - t0 - eval_seconds
             speed = (step - t0_step) / elapsed if elapsed > 0 else 0.0
             row = dict(
                 step=step,
@@ -822,6 +824,7 @@ def train(
             checkpoint_due = step >= next_ckpt
 
         if cfg.eval_episodes and step % cfg.eval_every == 0:
+            t = time.perf_counter()
             result = evaluate_episodes(
                 eval_env,
                 greedy,
@@ -831,6 +834,7 @@ def train(
                 epsilon=cfg.eval_epsilon,
                 rng=streams.eval_rng(),
             )
+            eval_seconds += time.perf_counter() - t
             mean = result.mean
             eval_steps.append(step)
             eval_means.append(mean)
@@ -877,7 +881,7 @@ def train(
         lambda kept: save_checkpoint(run.last_checkpoint, kept),
         run.last_checkpoint,
     )
-    elapsed = time.perf_counter() - t0
+    elapsed = time.perf_counter() - t0 - eval_seconds
     return RunRecord(
         run_dir=run.path,
         algo=ALGO,
