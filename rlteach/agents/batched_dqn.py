@@ -30,7 +30,7 @@ import torch.nn.functional as F
 from rlteach import distributional, losses, targets
 from rlteach.agents.batched_offpolicy import SeedRuns, _adam, _count_step
 from rlteach.envs.make import check_discrete, is_atari, make_env
-from rlteach.errors import RLTeachError, require
+from rlteach.errors import RLTeachError
 from rlteach.training.batched import (
     Stacked,
     StackedTargets,
@@ -38,7 +38,10 @@ from rlteach.training.batched import (
     call,
     check_seeds,
     clip_grad_norms,
+    closing_lanes,
+    open_lane_logs,
     optimizer_slice,
+    prepare_lanes,
     resume_lanes,
     seedwise,
     stack_batches,
@@ -266,9 +269,8 @@ def train_dqn_seeds(
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     streams = Streams()
-    lanes: list[_Lane] = []
     clock = WallClock()
-    try:
+    with closing_lanes([]) as lanes:
         for k, seed in enumerate(seeds):
             cfg_k = dataclasses.replace(
                 cfg, seed=seed, run_dir=seed_run_dir(cfg, seed)
@@ -297,35 +299,12 @@ def train_dqn_seeds(
             )
             run = RunDir(cfg_k.default_run_dir())
             lanes.append(_Lane(k, cfg_k, agent, env, eval_env, replay, run))
-        paths = [lane.run.path.resolve() for lane in lanes]
-        require(
-            len(set(paths)) == len(paths),
-            "two seeds would share a run folder; give run_dir without "
-            "a seed in it",
+        step, pending = prepare_lanes(
+            lanes, resume, overwrite, lambda ls: _resume(ls, streams, clock)
         )
-        # the folder rules of a single-seed run, for every seed's folder
-        for lane in lanes:
-            lane.run.prepare(resume, overwrite)
-        step, pending = 0, {}
-        if resume:
-            step, pending = _resume(lanes, streams, clock)
         learner = BatchedDQN([lane.agent for lane in lanes], streams)
-        for lane in lanes:
-            if not resume:
-                lane.run.create(config_to_dict(lane.cfg))
-            lane.log = CSVLogger(lane.run.log_path, dqn.LOG_FIELDS,
-                                 append=resume)  # fmt: skip
-            if lane.k in pending:
-                lane.replay_episode(pending[lane.k])
-            else:
-                lane.reset()
+        open_lane_logs(lanes, resume, pending, lambda lane: dqn.LOG_FIELDS)
         return _loop(cfg, seeds, lanes, learner, streams, step, stop_at, clock)
-    finally:
-        for lane in lanes:
-            if lane.log is not None:
-                lane.log.close()
-            lane.env.close()
-            lane.eval_env.close()
 
 
 def _resume(

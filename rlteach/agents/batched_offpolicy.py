@@ -39,8 +39,11 @@ from rlteach.training.batched import (
     Streams,
     call,
     check_seeds,
+    closing_lanes,
     load_optimizer_slices,
+    open_lane_logs,
     optimizer_slice,
+    prepare_lanes,
     resume_lanes,
     stack_batches,
     stop_diverged,
@@ -533,9 +536,8 @@ def train_seeds(
     from rlteach.agents.sac import default_run_dir
 
     streams = Streams()
-    lanes: list[_Lane] = []
     clock = WallClock()
-    try:
+    with closing_lanes([]) as lanes:
         for k, seed in enumerate(seeds):
             cfg_k = dataclasses.replace(
                 cfg, seed=seed, run_dir=seed_run_dir(cfg, seed)
@@ -548,38 +550,15 @@ def train_seeds(
             lanes.append(
                 _Lane(k, cfg_k, agent, env, eval_env, replay, run, algo)
             )
-        paths = [lane.run.path.resolve() for lane in lanes]
-        require(
-            len(set(paths)) == len(paths),
-            "two seeds would share a run folder; give run_dir without "
-            "a seed in it",
+        step, pending = prepare_lanes(
+            lanes, resume, overwrite, lambda ls: _resume(ls, streams, clock)
         )
-        # the folder rules of a single-seed run, for every seed's folder
-        for lane in lanes:
-            lane.run.prepare(resume, overwrite)
-        step, pending = 0, {}
-        if resume:
-            step, pending = _resume(lanes, streams, clock)
         learner = batched_cls([lane.agent for lane in lanes], streams)
-        for lane in lanes:
-            if not resume:
-                lane.run.create(config_to_dict(lane.cfg))
-            lane.log = CSVLogger(
-                lane.run.log_path,
-                log_fields + lane.agent.metric_names,
-                append=resume,
-            )
-            if lane.k in pending:
-                lane.replay_episode(pending[lane.k])
-            else:
-                lane.reset()
+        open_lane_logs(
+            lanes, resume, pending,
+            lambda lane: log_fields + lane.agent.metric_names,
+        )  # fmt: skip
         return _loop(cfg, seeds, lanes, learner, streams, step, stop_at, clock)
-    finally:
-        for lane in lanes:
-            if lane.log is not None:
-                lane.log.close()
-            lane.env.close()
-            lane.eval_env.close()
 
 
 def _resume(

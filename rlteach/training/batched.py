@@ -22,13 +22,15 @@ its own seed, exactly as a single-seed run builds it; then
   through the same :class:`~rlteach.training.divergence.DivergenceGuard`
   a single-seed run uses, so its message is the same.
 - :func:`resume_lanes` reads every seed's last checkpoint back into its
-  lane, for all the batched learners.
+  lane, for all the batched learners; :func:`prepare_lanes`,
+  :func:`open_lane_logs` and :func:`closing_lanes` are the rest of the
+  set-up and tear-down every batched trainer does for its seeds' runs.
 """
 
 from __future__ import annotations
 
 import re
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import fields
 from typing import Any
@@ -40,6 +42,7 @@ from torch.utils._pytree import tree_flatten, tree_unflatten
 from rlteach.errors import RLTeachError, require
 from rlteach.training.checkpoint import WallClock, load_checkpoint
 from rlteach.training.run import (
+    CSVLogger,
     check_resume_config,
     config_defaults,
     config_to_dict,
@@ -353,6 +356,64 @@ def resume_lanes(
     if clock is not None:  # one process saved them all: one wall time
         clock.carry(ckpts[0])
     return step, ckpts
+
+
+def prepare_lanes(
+    lanes: Sequence[Any],
+    resume: bool,
+    overwrite: bool,
+    resume_fn: Callable[[Sequence[Any]], tuple[int, dict]],
+) -> tuple[int, dict]:
+    """The folder rules of a single-seed run, for every seed's folder.
+
+    Refuses two seeds sharing one folder, then prepares each
+    (:meth:`~rlteach.training.run.RunDir.prepare`: a folder that holds a
+    run is refused unless ``resume`` or ``overwrite``) and, with
+    ``resume``, returns ``resume_fn(lanes)``: the step the seeds pick up
+    at and each seed's actions of the episode under way, by lane index.
+    """
+    paths = [lane.run.path.resolve() for lane in lanes]
+    require(
+        len(set(paths)) == len(paths),
+        "two seeds would share a run folder; give run_dir without "
+        "a seed in it",
+    )
+    for lane in lanes:
+        lane.run.prepare(resume, overwrite)
+    return resume_fn(lanes) if resume else (0, {})
+
+
+def open_lane_logs(
+    lanes: Sequence[Any],
+    resume: bool,
+    pending: dict,
+    fields_of: Callable[[Any], list[str]],
+) -> None:
+    """Write each new seed's config, open its log (appending on resume)
+    and start its env: a fresh seeded reset, or the replayed actions of
+    its episode under way (``pending``)."""
+    for lane in lanes:
+        if not resume:
+            lane.run.create(config_to_dict(lane.cfg))
+        lane.log = CSVLogger(lane.run.log_path, fields_of(lane), append=resume)
+        if lane.k in pending:
+            lane.replay_episode(pending[lane.k])
+        else:
+            lane.reset()
+
+
+@contextmanager
+def closing_lanes(lanes: list) -> Iterator[list]:
+    """Close every lane's log and envs however the run ends (the lanes
+    are appended to ``lanes`` inside the block)."""
+    try:
+        yield lanes
+    finally:
+        for lane in lanes:
+            if lane.log is not None:
+                lane.log.close()
+            lane.env.close()
+            lane.eval_env.close()
 
 
 _RANGE = re.compile(r"^(\d+)-(\d+)$")
