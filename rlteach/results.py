@@ -679,6 +679,17 @@ def _claims() -> list[tuple[str, str, str, str, str, int | None]]:
                 300_000,
             )
         )
+    for task in ("Ant", "HalfCheetah"):  # the seed's 4.2.2, at 1M steps
+        out.append(
+            (
+                "12",
+                f"the learned alpha matches or beats alpha = 0.2 on {task}",
+                f"sac-{task.lower()}-auto",
+                f"sac-{task.lower()}-fixed02",
+                "at_least",
+                None,
+            )
+        )
     hopper = "sac-hopper-fixed02"
     out += [
         ("14", "noisy nets change little (alpha = 0.2, Hopper)",
