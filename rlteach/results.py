@@ -371,14 +371,17 @@ def run_finals(runs: Sequence[Path], at: int | None = None) -> list[float]:
     return out
 
 
-def evaluation_spread(run: Path, after: int) -> dict[str, float]:
+def evaluation_spread(
+    run: Path, after: int, above: float | None = None
+) -> dict[str, Any]:
     """How one run's evaluations behave, for the book's "what the runs
     show" cells: its final return (:func:`run_finals`), its best
     evaluation and the step of it, and, over the evaluations at or after
     step ``after``, their median, 10th and 90th percentiles and the median
     standard deviation of the episodes within one evaluation (``within``:
     small when the swings are between evaluations, not chance inside
-    one)."""
+    one). With ``above``, also ``first_above``: the step of the first
+    evaluation above that return (None: never)."""
     from rlteach.plots import curve, load_runs
 
     log = load_runs(Path(run))[0]
@@ -391,7 +394,11 @@ def evaluation_spread(run: Path, after: int) -> dict[str, float]:
         f"(the last is at {steps[-1] if steps.size else 0:,.0f})",
     )
     p10, p90 = np.percentile(means[late], [10, 90])
-    return {
+    out: dict[str, Any] = {}
+    if above is not None:
+        hits = steps[means > above]
+        out["first_above"] = int(hits[0]) if hits.size else None
+    return out | {
         "final": run_finals([run])[0],
         "best": float(means.max()),
         "best_at": int(steps[means.argmax()]),
@@ -411,6 +418,17 @@ def spread_line(name: str, spread: dict[str, float], after: int) -> str:
         f"{s['median']:.0f}, 10th-90th percentile [{s['p10']:.0f}, "
         f"{s['p90']:.0f}], median std within an evaluation "
         f"{s['within']:.0f}"
+    )
+
+
+def verdict_line(what: str, v: dict[str, Any]) -> str:
+    """One printed line for a :func:`verdict` with an interval: ``what``,
+    the difference of the mean final returns, its 95% Welch interval and
+    the verdict."""
+    lo, hi = v["interval"]
+    return (
+        f"{what}, final return: {v['difference']:+.0f}, 95% Welch "
+        f"interval [{lo:+.0f}, {hi:+.0f}]: {v['verdict']}"
     )
 
 

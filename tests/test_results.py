@@ -392,8 +392,27 @@ def test_evaluation_spread_by_hand(tmp_path):
     assert spread["p10"] == pytest.approx(5 + 0.4 * (60 - 5))
     assert spread["p90"] == pytest.approx(80 + 0.6 * (90 - 80))
     assert spread["within"] == 4.0  # median of 2, 3, 4, 5, 6
+    assert "first_above" not in spread
+    # the first mean above 55 is 60, at step 600; none is above 90
+    assert (
+        results.evaluation_spread(folder, 600, above=55)["first_above"] == 600
+    )
+    assert (
+        results.evaluation_spread(folder, 600, above=90)["first_above"] is None
+    )
     with pytest.raises(RLTeachError, match="no evaluation at or after"):
         results.evaluation_spread(folder, after=2000)
+
+
+def test_verdict_line_prints_the_difference_interval_and_verdict():
+    v = results.verdict([10.0, 12.0, 14.0], [1.0, 2.0, 3.0], "greater")
+    lo, hi = v["interval"]
+    assert lo > 0  # 10 apart, spreads of 2 and 1
+    line = results.verdict_line("A minus B", v)
+    assert line == (
+        f"A minus B, final return: +10, 95% Welch interval "
+        f"[{lo:+.0f}, {hi:+.0f}]: confirmed"
+    )
 
 
 def test_claims_table_reads_entries_at_a_step_and_says_pending(
