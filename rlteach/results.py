@@ -394,12 +394,18 @@ def evaluation_spread(
         f"(the last is at {steps[-1] if steps.size else 0:,.0f})",
     )
     p10, p90 = np.percentile(means[late], [10, 90])
+    budget = int(
+        json.loads((Path(run) / "config.json").read_text())["total_steps"]
+    )
+    kept = steps <= budget  # as run_finals, from the log read once
     out: dict[str, Any] = {}
     if above is not None:
         hits = steps[means > above]
         out["first_above"] = int(hits[0]) if hits.size else None
     return out | {
-        "final": run_finals([run])[0],
+        "final": final_return(
+            steps[kept].tolist(), means[kept].tolist(), budget
+        ),
         "best": float(means.max()),
         "best_at": int(steps[means.argmax()]),
         "median": float(np.median(means[late])),
