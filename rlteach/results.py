@@ -930,6 +930,7 @@ def publish(
         "commit": commit if commit is not None else git_commit(),
         # a resumed run's config.json dates its last start, not its first
         "last_started" if resumed else "started": _iso(started),
+        **_first_start(ckpt, resumed),
         "finished": _iso(final.stat().st_mtime),
         "wall_seconds": round(wall, 3),
         "wall_time_note": wall_note,
@@ -985,6 +986,13 @@ def _wall_time(
         "checkpoint the next one resumed from, carried in the checkpoints"
     )
     return float(carried), note, True
+
+
+def _first_start(ckpt: dict, resumed: bool) -> dict[str, str]:
+    """``started`` for a resumed run whose checkpoints carry its first
+    start (:class:`~rlteach.training.checkpoint.WallClock`); else none."""
+    first = ckpt.get("first_started")
+    return {"started": _iso(first)} if resumed and first is not None else {}
 
 
 def _iso(timestamp: float) -> str:

@@ -133,7 +133,8 @@ def test_a_resumed_run_is_published_with_its_measured_wall_time(
     assert info["wall_seconds"] == 80.0
     assert info["steps_per_second"] == 5.0  # 400 steps in 80 s
     assert info["wall_time_note"] == "two pieces, 50 s and 30 s"
-    assert "last_started" in info and "started" not in info
+    # its final checkpoint carries when its first process started
+    assert info["started"] <= info["last_started"] <= info["finished"]
 
 
 def test_a_resumed_run_carries_its_wall_time_into_run_json(tmp_path):
@@ -155,7 +156,10 @@ def test_a_resumed_run_carries_its_wall_time_into_run_json(tmp_path):
     assert info["wall_seconds"] == round(final["wall_seconds"], 3)
     assert info["pieces"] == 2
     assert info["wall_time_note"].startswith("the sum of the 2 processes'")
-    assert "last_started" in info and "started" not in info
+    # the first process's start, carried through the resume
+    assert final["first_started"] == first["first_started"]
+    assert info["started"] == results._iso(first["first_started"])
+    assert info["started"] <= info["last_started"] <= info["finished"]
 
 
 def test_a_run_resumed_from_a_checkpoint_without_wall_time_needs_it_given(
@@ -165,7 +169,7 @@ def test_a_run_resumed_from_a_checkpoint_without_wall_time_needs_it_given(
     sac.train(cfg, stop_at=150)
     last = cfg.default_run_dir() / "checkpoints" / "last.pt"
     older = load_checkpoint(last)  # as checkpoints were before the count
-    for key in ("rlteach_format", "wall_seconds", "pieces"):
+    for key in ("rlteach_format", "wall_seconds", "pieces", "first_started"):
         del older[key]
     save_checkpoint(last, older)
     sac.train(cfg, resume=True)
@@ -178,7 +182,9 @@ def test_a_run_resumed_from_a_checkpoint_without_wall_time_needs_it_given(
         cfg.default_run_dir(), "x", "cmd", root=tmp_path / "r",
         video_seconds=0.5, wall_seconds=12.5, wall_note="measured by hand",
     )  # fmt: skip
-    assert json.loads((dest / "run.json").read_text())["wall_seconds"] == 12.5
+    info = json.loads((dest / "run.json").read_text())
+    assert info["wall_seconds"] == 12.5
+    assert "last_started" in info and "started" not in info  # unknown
 
 
 def test_a_partial_folder_is_listed_as_partial(finished_run, tmp_path):

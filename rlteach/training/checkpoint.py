@@ -240,26 +240,35 @@ class WallClock:
     (``pieces``); a resumed run goes on counting from there. What a killed
     process ran past its last checkpoint is done again, and not counted.
     A run resumed from a checkpoint that has no ``wall_seconds`` (written
-    before checkpoints carried it) has an unknown cost: None.
+    before checkpoints carried it) has an unknown cost: None. Each
+    checkpoint also carries when the first process started
+    (``first_started``, seconds since the epoch; None when unknown), which
+    a resumed run's config.json no longer tells.
     """
 
     def __init__(self) -> None:
         self._t0 = time.perf_counter()
         self.before: float | None = 0.0
         self.pieces = 1
+        self.first_started: float | None = time.time()
 
     def carry(self, ckpt: dict[str, Any]) -> None:
         """Go on with the count of the process that saved ``ckpt``."""
         before = ckpt.get("wall_seconds")
         self.before = None if before is None else float(before)
         self.pieces = int(ckpt.get("pieces", 1)) + 1
+        self.first_started = ckpt.get("first_started")
 
     def state(self) -> dict[str, Any]:
-        """The two checkpoint entries, as of now."""
+        """The checkpoint entries, as of now."""
         spent = None
         if self.before is not None:
             spent = self.before + time.perf_counter() - self._t0
-        return {"wall_seconds": spent, "pieces": self.pieces}
+        return {
+            "wall_seconds": spent,
+            "pieces": self.pieces,
+            "first_started": self.first_started,
+        }
 
 
 @dataclass
