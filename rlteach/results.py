@@ -108,12 +108,15 @@ def read_evaluations(log_csv: Path) -> tuple[list[int], list[float]]:
 
 
 def final_return(steps: Sequence[int], means: Sequence[float], budget: int):
-    """Mean evaluation over the last ``FINAL_FRACTION`` of ``budget``."""
-    if not means:
+    """Mean evaluation over the last ``FINAL_FRACTION`` of ``budget``;
+    evaluations after step ``budget`` are not part of it (a longer run read
+    as a run of that budget). None when no evaluation is."""
+    kept = [(s, m) for s, m in zip(steps, means, strict=True) if s <= budget]
+    if not kept:
         return None
     start = (1 - FINAL_FRACTION) * budget
-    last = [m for s, m in zip(steps, means, strict=True) if s >= start]
-    return float(np.mean(last or [means[-1]]))
+    last = [m for s, m in kept if s >= start]
+    return float(np.mean(last or [kept[-1][1]]))
 
 
 def interquartile_mean(values: Sequence[float]) -> float:
@@ -360,12 +363,7 @@ def run_finals(runs: Sequence[Path], at: int | None = None) -> list[float]:
                     f"{run}: its first {at:,} steps are not a run of "
                     f"{at:,} steps ({schedule})"
                 )
-        kept = [
-            (s, m) for s, m in zip(steps, means, strict=True) if s <= budget
-        ]
-        value = final_return(
-            [s for s, _ in kept], [m for _, m in kept], budget
-        )
+        value = final_return(steps, means, budget)
         if value is not None:
             out.append(value)
     return out
@@ -397,15 +395,12 @@ def evaluation_spread(
     budget = int(
         json.loads((Path(run) / "config.json").read_text())["total_steps"]
     )
-    kept = steps <= budget  # as run_finals, from the log read once
     out: dict[str, Any] = {}
     if above is not None:
         hits = steps[means > above]
         out["first_above"] = int(hits[0]) if hits.size else None
     return out | {
-        "final": final_return(
-            steps[kept].tolist(), means[kept].tolist(), budget
-        ),
+        "final": final_return(steps.tolist(), means.tolist(), budget),
         "best": float(means.max()),
         "best_at": int(steps[means.argmax()]),
         "median": float(np.median(means[late])),

@@ -410,6 +410,16 @@ def test_evaluation_spread_by_hand(tmp_path):
         results.evaluation_spread(folder, after=2000)
 
 
+def test_final_return_reads_only_the_budget_s_last_tenth():
+    steps, means = [100, 900, 950, 1000, 1100], [1.0, 2.0, 4.0, 6.0, 99.0]
+    # steps 900 to 1000 are the last 10% of 1,000; 1,100 is past it
+    assert results.final_return(steps, means, 1000) == pytest.approx(4.0)
+    # no evaluation in the last tenth: the last one within the budget
+    assert results.final_return(steps, means, 800) == 1.0
+    assert results.final_return(steps, means, 50) is None
+    assert results.final_return([], [], 1000) is None
+
+
 def test_verdict_line_prints_the_difference_interval_and_verdict():
     v = results.verdict([10.0, 12.0, 14.0], [1.0, 2.0, 3.0], "greater")
     lo, hi = v["interval"]
