@@ -164,3 +164,25 @@ def test_evaluation_protocol_defaults_and_checks():
             dqn.make_config("cartpole", **bad).validate()
     with pytest.raises(RLTeachError, match="eval_max_steps"):
         dqn.make_config("cartpole", eval_max_steps=0).validate()
+
+
+def test_evaluation_sums_the_info_terms_of_each_episode():
+    env = make_env("Hopper-v5", for_eval=True)
+    terms = ("reward_forward", "reward_ctrl", "reward_survive")
+    push = np.full(env.action_space.shape, 0.7, dtype=np.float32)
+    out = evaluate_episodes(env, lambda o: push, 3, seed=5, sums=terms)
+    assert set(out.sums) == set(terms)
+    assert all(len(out.sums[t]) == 3 for t in terms)
+    # Hopper-v5's reward is these three terms: their sums give the return
+    total = np.sum([out.sums[t] for t in terms], axis=0)
+    np.testing.assert_allclose(total, out.returns, rtol=1e-9)
+    # the healthy bonus is 1 a step, but not on the last: the pushed hopper
+    # falls well before the time limit, and the step it falls on is unhealthy
+    assert max(out.lengths) < 100
+    np.testing.assert_allclose(
+        out.sums["reward_survive"], np.array(out.lengths) - 1
+    )
+    assert max(out.sums["reward_ctrl"]) < 0  # torque costs
+    assert evaluate_episodes(env, lambda o: push, 1, seed=5).sums == {}
+    with pytest.raises(RLTeachError, match="no 'reward_nothing'"):
+        evaluate_episodes(env, lambda o: push, 1, 5, sums=("reward_nothing",))

@@ -30,6 +30,10 @@ class Evaluation:
     cut: list[bool]
     """True where ``max_steps`` stopped the episode before the env ended
     it."""
+    sums: dict[str, list[float]] = dataclasses.field(default_factory=dict)
+    """Per episode, the sum over its steps of each ``info`` entry named in
+    :func:`evaluate_episodes`' ``sums`` (a MuJoCo task's reward terms:
+    ``"reward_forward"``, ``"reward_ctrl"``, ...)."""
 
     @property
     def mean(self) -> float:
@@ -52,6 +56,7 @@ def evaluate_episodes(
     max_steps: int | None = None,
     epsilon: float = 0.0,
     rng: np.random.Generator | None = None,
+    sums: tuple[str, ...] = (),
 ) -> Evaluation:
     r"""Run ``episodes`` episodes; return their returns, lengths and cuts.
 
@@ -62,7 +67,10 @@ def evaluate_episodes(
     random action with probability :math:`\epsilon` instead of
     ``act_fn(obs)`` (Nature DQN evaluates with 0.05, Dopamine and Rainbow
     with 0.001); the coins come from ``rng`` (default: a generator derived
-    from ``seed``).
+    from ``seed``). Each name in ``sums`` is an entry of the ``info`` that
+    the env's ``step`` returns, summed over each episode into
+    :attr:`Evaluation.sums`: where a return comes from (moving forward,
+    staying healthy, paying for torque).
     """
     require(0.0 <= epsilon <= 1.0, f"epsilon must be in [0, 1], got {epsilon}")
     require(
@@ -82,23 +90,33 @@ def evaluate_episodes(
             rng = np.random.default_rng(
                 np.random.SeedSequence(seed, spawn_key=(1,))
             )
-    result = Evaluation([], [], [])
+    result = Evaluation([], [], [], {name: [] for name in sums})
     for i in range(episodes):
         obs, _ = env.reset(seed=seed + i)
         total, steps = 0.0, 0
+        parts = dict.fromkeys(sums, 0.0)
         terminated = truncated = cut = False
         while not (terminated or truncated or cut):
             if n_actions and rng.random() < epsilon:
                 action = int(rng.integers(n_actions))
             else:
                 action = act_fn(obs)
-            obs, reward, terminated, truncated, _ = env.step(action)
+            obs, reward, terminated, truncated, info = env.step(action)
             total += float(reward)
+            for name in sums:
+                require(
+                    name in info,
+                    f"the env's step info has no {name!r} to sum (it has "
+                    f"{sorted(info)})",
+                )
+                parts[name] += float(info[name])
             steps += 1
             cut = max_steps is not None and steps >= max_steps
         result.returns.append(total)
         result.lengths.append(steps)
         result.cut.append(bool(cut and not (terminated or truncated)))
+        for name in sums:
+            result.sums[name].append(parts[name])
     return result
 
 
