@@ -757,11 +757,18 @@ def full_scale(entry: str, what: str = "") -> list[Path]:
         cost = sweep.estimate(specs[0], results_root())
         seeds = ", ".join(str(s.seed) for s in specs)
         seeds = f"seed{'s' if len(specs) > 1 else ''} {seeds}"
+        # an estimate that leaves a cost out says which, and that it is low
+        unpriced = [p for p in cost.basis.split("; ") if "not priced" in p]
+        hours = (
+            f"over {cost.cpu_hours:.1f} CPU-hours "
+            f"({unpriced[0].removesuffix(' (a low estimate)')})"
+            if unpriced
+            else f"about {cost.cpu_hours:.1f} CPU-hours"
+        )
         book.pending(
             f"rlteach sweep experiments/{file} --only entry={entry}",
             f"{what or entry} ({specs[0].budget:,} steps, {seeds}; "
-            f"about {cost.cpu_hours:.1f} CPU-hours and "
-            f"{cost.memory_gb:.1f} GB per seed)",
+            f"{hours} and {cost.memory_gb:.1f} GB per seed)",
         )
     return done
 

@@ -546,6 +546,8 @@ def estimate(spec: RunSpec, results: Path) -> Cost:
         basis = (
             f"benchmark: {case}, Hopper-v5, batch 32, evaluations not counted"
         )
+        if cfg.batch_size > 32:  # each gradient step costs more
+            basis += f"; batch {cfg.batch_size} not priced (a low estimate)"
         obs, act = _dims(cfg.env_id)
         replay_gb = cfg.buffer_size * (8 * obs + 4 * act + 6) / GB
     memory = spec.memory_gb or round(base_gb + replay_gb, 1)

@@ -518,6 +518,14 @@ def test_a_pending_entry_states_its_seeds(monkeypatch, tmp_path):
     results.full_scale("sac-hopper-auto")  # three
     assert "500,000 steps, seed 0;" in said[0]
     assert "1,000,000 steps, seeds 0, 1, 2;" in said[1]
+    # with no like run to price it, the batch-256 entry's estimate comes
+    # from the batch-32 benchmark, and the note says it is low and why
+    monkeypatch.setattr(results, "results_root", lambda: tmp_path)
+    results.full_scale("sac-ant-auto-b256")
+    results.full_scale("sac-hopper-auto")
+    assert "; over " in said[2]
+    assert "CPU-hours (batch 256 not priced)" in said[2]
+    assert "; about " in said[3] and "not priced" not in said[3]
 
 
 def test_every_seed_waits_for_all_of_an_entrys_seeds():

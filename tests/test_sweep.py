@@ -360,8 +360,11 @@ def test_estimates_prefer_the_wall_time_of_like_runs(tmp_path):
     assert cost.cpu_hours == pytest.approx(1e6 * 7.5e-3 / 3600)
     assert "g, h" in cost.basis and "evaluations included" in cost.basis
     assert cost.memory_gb == bench.memory_gb
-    # the batch-256 Ant entry is priced by batch-256 Ant runs only
+    # the batch-256 Ant entry is priced by batch-256 Ant runs only; without
+    # one, the batch-32 benchmark prices it and says that this is low
     ant = specs["sac-ant-auto-b256-s0"]
+    assert "batch 256 not priced" in sweep.estimate(ant, tmp_path).basis
+    assert "not priced" not in bench.basis
     _fake_run(tmp_path, "i", ant, 40.0)
     assert sweep.estimate(ant, tmp_path).cpu_hours == pytest.approx(
         1e6 * 25e-3 / 3600
