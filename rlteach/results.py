@@ -758,11 +758,10 @@ def full_scale(entry: str, what: str = "") -> list[Path]:
         seeds = ", ".join(str(s.seed) for s in specs)
         seeds = f"seed{'s' if len(specs) > 1 else ''} {seeds}"
         # an estimate that leaves a cost out says which, and that it is low
-        unpriced = [p for p in cost.basis.split("; ") if "not priced" in p]
         hours = (
             f"over {cost.cpu_hours:.1f} CPU-hours "
-            f"({unpriced[0].removesuffix(' (a low estimate)')})"
-            if unpriced
+            f"({', '.join(cost.unpriced)} not priced)"
+            if cost.unpriced
             else f"about {cost.cpu_hours:.1f} CPU-hours"
         )
         book.pending(

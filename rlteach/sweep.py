@@ -410,6 +410,9 @@ class Cost:
     cpu_hours: float
     memory_gb: float
     basis: str
+    unpriced: tuple[str, ...] = ()
+    """What the per-step price leaves out (``"double"``, ``"batch 256"``),
+    so that ``cpu_hours`` is low; ``basis`` names them too."""
 
 
 #: The settings that change what one step costs: a run measured with the
@@ -503,19 +506,14 @@ def estimate(spec: RunSpec, results: Path) -> Cost:
             for k in ("env_step_ms", "act_ms", "add_ms")
         )
         ms = acting + (loop_ms - acting) / cfg.train_freq
-        extra = [
+        unpriced = tuple(
             name
             for name in ("double", "dueling", "noisy", "prioritized")
             if getattr(cfg, name) and kind == "nature"
-        ]
+        )
         basis = (
             f"benchmark: DQN {kind}, Pong, train_freq {cfg.train_freq}, "
             "evaluations not counted"
-            + (
-                f"; {', '.join(extra)} not priced (a low estimate)"
-                if extra
-                else ""
-            )
         )
         if is_atari(cfg.env_id):
             rows = replay.get("rows") or [{}]
@@ -546,15 +544,17 @@ def estimate(spec: RunSpec, results: Path) -> Cost:
         basis = (
             f"benchmark: {case}, Hopper-v5, batch 32, evaluations not counted"
         )
-        if cfg.batch_size > 32:  # each gradient step costs more
-            basis += f"; batch {cfg.batch_size} not priced (a low estimate)"
+        # each gradient step of a larger batch costs more
+        unpriced = (f"batch {cfg.batch_size}",) if cfg.batch_size > 32 else ()
         obs, act = _dims(cfg.env_id)
         replay_gb = cfg.buffer_size * (8 * obs + 4 * act + 6) / GB
     memory = spec.memory_gb or round(base_gb + replay_gb, 1)
+    if unpriced:
+        basis += f"; {', '.join(unpriced)} not priced (a low estimate)"
     measured = measured_rate(spec, results)
-    if measured is not None:
-        ms, basis = measured
-    return Cost(spec.budget * ms / 1000 / 3600, memory, basis)
+    if measured is not None:  # like runs paid for everything
+        (ms, basis), unpriced = measured, ()
+    return Cost(spec.budget * ms / 1000 / 3600, memory, basis, unpriced)
 
 
 # -- the task that runs on a Ray worker ---------------------------------

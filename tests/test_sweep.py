@@ -364,7 +364,8 @@ def test_estimates_prefer_the_wall_time_of_like_runs(tmp_path):
     # one, the batch-32 benchmark prices it and says that this is low
     ant = specs["sac-ant-auto-b256-s0"]
     assert "batch 256 not priced" in sweep.estimate(ant, tmp_path).basis
-    assert "not priced" not in bench.basis
+    assert sweep.estimate(ant, tmp_path).unpriced == ("batch 256",)
+    assert "not priced" not in bench.basis and bench.unpriced == ()
     _fake_run(tmp_path, "i", ant, 40.0)
     assert sweep.estimate(ant, tmp_path).cpu_hours == pytest.approx(
         1e6 * 25e-3 / 3600
@@ -381,6 +382,7 @@ def test_estimates_prefer_the_wall_time_of_like_runs(tmp_path):
     assert sweep.measured_rate(double, tmp_path) is None
     assert "double not priced" in sweep.estimate(double, tmp_path).basis
     assert "prioritized not priced" in sweep.estimate(per, tmp_path).basis
+    assert sweep.estimate(per, tmp_path).unpriced == ("prioritized",)
     assert "not priced" not in sweep.estimate(nature, tmp_path / "no").basis
 
 
