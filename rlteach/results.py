@@ -746,17 +746,21 @@ def seed_claims(chapter: str | None = None) -> str:
 def full_scale(entry: str, what: str = "") -> list[Path]:
     """The complete runs of sweep ``entry`` in ``results/``, by seed.
 
-    When none is there, says so (:func:`rlteach.book.pending`) with the
-    command that makes them and their estimated cost, and returns ``[]``.
+    While some seed is missing, says so (:func:`rlteach.book.pending`):
+    the seeds not run yet, the command that makes them (a sweep skips
+    finished runs) and their estimated cost; returns the complete ones
+    (``[]`` when none is there).
     """
     from rlteach import book, sweep
 
     file, specs = sweep_entry(entry)
     done = complete_runs(entry)
-    if not done:
-        cost = sweep.estimate(specs[0], results_root())
-        seeds = ", ".join(str(s.seed) for s in specs)
-        seeds = f"seed{'s' if len(specs) > 1 else ''} {seeds}"
+    names = {Path(run).name for run in done}
+    missing = [spec for spec in specs if spec.name not in names]
+    if missing:
+        cost = sweep.estimate(missing[0], results_root())
+        seeds = ", ".join(str(s.seed) for s in missing)
+        seeds = f"seed{'s' if len(missing) > 1 else ''} {seeds}"
         # an estimate that leaves a cost out says which, and that it is low
         hours = (
             f"over {cost.cpu_hours:.1f} CPU-hours "
@@ -766,7 +770,7 @@ def full_scale(entry: str, what: str = "") -> list[Path]:
         )
         book.pending(
             f"rlteach sweep experiments/{file} --only entry={entry}",
-            f"{what or entry} ({specs[0].budget:,} steps, {seeds}; "
+            f"{what or entry} ({missing[0].budget:,} steps, {seeds}; "
             f"{hours} and {cost.memory_gb:.1f} GB per seed)",
         )
     return done

@@ -263,14 +263,17 @@ def test_full_scale_reads_sweep_entries_only(monkeypatch, tmp_path):
     with pytest.raises(RLTeachError, match="no sweep entry"):
         results.full_scale("sac-hopper-nonexistent")
     said = []
-    monkeypatch.setattr(book, "pending", lambda cmd, what: said.append(cmd))
+    monkeypatch.setattr(
+        book, "pending", lambda cmd, what: said.append((cmd, what))
+    )
     monkeypatch.setattr(
         book, "results_path", lambda *parts, **_: tmp_path.joinpath(*parts)
     )
-    assert results.full_scale("sac-hopper-auto") == []
-    assert said == [
+    command = (
         "rlteach sweep experiments/seed_sac.toml --only entry=sac-hopper-auto"
-    ]
+    )
+    assert results.full_scale("sac-hopper-auto") == []
+    assert [cmd for cmd, _ in said] == [command]
     # a complete seed folder is returned, a partial one is not
     for seed, final in ((0, True), (1, False)):
         folder = tmp_path / f"sac-hopper-auto-s{seed}"
@@ -281,7 +284,18 @@ def test_full_scale_reads_sweep_entries_only(monkeypatch, tmp_path):
     assert results.full_scale("sac-hopper-auto") == [
         tmp_path / "sac-hopper-auto-s0"
     ]
-    assert len(said) == 1
+    # the seeds still missing are named, with the same command (a sweep
+    # skips the finished run)
+    assert said[1][0] == command and "seeds 1, 2;" in said[1][1]
+    assert "seed 0" not in said[1][1]
+    (tmp_path / "sac-hopper-auto-s2" / "checkpoints").mkdir(parents=True)
+    (tmp_path / "sac-hopper-auto-s2" / "log.csv").write_text("step\n")
+    (tmp_path / "sac-hopper-auto-s2" / "checkpoints" / "final.pt").touch()
+    assert len(results.full_scale("sac-hopper-auto")) == 2
+    assert "steps, seed 1;" in said[2][1]
+    (tmp_path / "sac-hopper-auto-s1" / "checkpoints" / "final.pt").touch()
+    assert len(results.full_scale("sac-hopper-auto")) == 3
+    assert len(said) == 3  # nothing is pending once every seed is there
 
 
 def test_budget_title_states_steps_and_seeds(tmp_path):
