@@ -76,6 +76,9 @@ sphinx:
       figure: "Figure %s"
     # Stream outputs (stdout, a progress bar's final state) as one block.
     nb_merge_streams: true
+    # Cells show rlteach.results' tables as Markdown outputs; myst-nb's
+    # default, CommonMark, has no tables and prints their pipes as text.
+    nb_render_markdown_format: gfm
     myst_heading_anchors: 3
     suppress_warnings:
       - myst.header

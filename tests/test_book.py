@@ -541,6 +541,29 @@ def test_rlteach_book_rejects_unknown_chapters(tmp_path):
         book.main(["--book", str(root), "--chapters", "02"])
 
 
+def test_a_markdown_table_from_a_cell_is_a_table_in_the_html(tmp_path):
+    """The full-scale cells display rlteach.results' tables as Markdown
+    outputs: built with the book's own _config.yml, such an output must
+    be an HTML table, not its pipes as a paragraph."""
+    (tmp_path / "_config.yml").write_text((BOOK / "_config.yml").read_text())
+    (tmp_path / "_toc.yml").write_text("format: jb-book\nroot: index\n")
+    header = (BOOK / "04_dueling.md").read_text().split("\n---\n")[0]
+    (tmp_path / "index.md").write_text(
+        header + "\n---\n\n# One table\n\n```{code-cell} ipython3\n"
+        "from IPython.display import Markdown, display\n\n"
+        "display(Markdown('| run | final |\\n| --- | ---: |\\n"
+        "| `a-s0` | 1,234 |\\n'))\n```\n"
+    )
+    result = book.build_html(
+        tmp_path, out=tmp_path / "_build", execute_notebooks="force"
+    )
+    page = (result.html / "index.html").read_text()
+    assert "<table" in page, "the Markdown table is not a table"
+    table = page[page.index("<table") : page.index("</table>")]
+    assert "1,234" in table and "a-s0" in table
+    assert "<p>| run |" not in page  # the source cell shows it, as code
+
+
 def test_missing_jupyter_book_says_what_to_install(monkeypatch, capsys):
     monkeypatch.setitem(sys.modules, "jupyter_book", None)
     with pytest.raises(RLTeachError, match=r"pip install -e '\.\[book\]'"):
